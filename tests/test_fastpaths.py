@@ -279,6 +279,67 @@ def test_mish_equals_aten_mish():
                                rtol=1e-10, atol=1e-12)
 
 
+def test_mish_without_gradient_and_in_float32():
+    x = torch.cat([torch.linspace(-100, 100, 2001), torch.randn(1000) * 3])
+    # float32: t = (1 - s^2) / (1 + s^2) loses its digits to cancellation where mish(x) ~ x e^x is
+    # below ~1e-6 in size (x < -15), hence the absolute tolerance
+    with torch.no_grad():
+        torch.testing.assert_close(_mish(x), F.mish(x), rtol=1e-5, atol=1e-5)
+    x64 = x.double().requires_grad_()
+    ref, = torch.autograd.grad(F.mish(x64).sum(), x64)
+    x32 = x.clone().requires_grad_()
+    out, = torch.autograd.grad(_mish(x32).sum(), x32)
+    torch.testing.assert_close(out.double(), ref, rtol=1e-5, atol=1e-5)
+
+
+def _unet_prior_with_mish(monkeypatch, mish, seed=0):
+    import torchrl_lpt.modules.prior as prior_module
+
+    monkeypatch.setattr(prior_module, "_mish", mish)
+    torch.manual_seed(seed)
+    prior = make_prior((2, 12), dim=4, dim_mults=(1, 2, 4)).double()
+    with torch.no_grad():  # the last conv is zero-initialised: make the UNet's own gradient non-zero
+        prior.module.out.weight.normal_(0, 0.5)
+        prior.module.out.bias.normal_()
+        for m in prior.module.modules():
+            if isinstance(m, torch.nn.GroupNorm):
+                m.weight.normal_(1, 0.3)
+                m.bias.normal_(0, 0.3)
+    return prior
+
+
+def test_unet_planning_gradient_equals_aten_mish_reference(monkeypatch):
+    """The planning target's value and z0-gradient (frozen parameters) through the UNet prior, and the
+    parameter gradients of a training pass, equal the same model built on ``F.mish``."""
+    from torchrl_lpt.langevin import frozen_parameters, plan_log_prob
+
+    torch.manual_seed(1)
+    head = make_return_head((2, 12)).double()
+    z0, y = torch.randn(5, 2, 12, dtype=torch.float64) * 2, torch.randn(5, dtype=torch.float64)
+    results = []
+    for mish in (_mish, F.mish):
+        prior = _unet_prior_with_mish(monkeypatch, mish)
+        target = plan_log_prob(prior, head.module, y, guidance_weight=3.0)
+        with frozen_parameters(prior, head):
+            z = z0.clone().requires_grad_()
+            lp = target(z)
+            g, = torch.autograd.grad(lp.sum(), z)
+        zz = prior(TensorDict({"z0": z0}, [5]))["z"]
+        params = list(prior.parameters())
+        pg = torch.autograd.grad((zz * torch.linspace(-1, 1, zz.numel(), dtype=zz.dtype).view_as(zz)).sum(), params)
+        with torch.no_grad():
+            z_nograd = prior(TensorDict({"z0": z0}, [5]))["z"]
+        results.append((lp.detach(), g, zz.detach(), z_nograd, pg))
+    (lp1, g1, z1, zn1, pg1), (lp2, g2, z2, zn2, pg2) = results
+    assert g2.abs().max() > 1e-3  # the reference gradient is not trivially zero
+    torch.testing.assert_close(lp1, lp2, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(g1, g2, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(z1, z2, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(zn1, z2, rtol=1e-12, atol=1e-12)
+    for a, b in zip(pg1, pg2):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
 def test_bf16_autocast_runs_through_the_blocked_kernel():
     g = _gen(K=8).float()
     obs, act, z = torch.randn(2, 40, 3), torch.randn(2, 40, 2), torch.randn(2, 2, 4)

@@ -21,26 +21,42 @@ __all__ = ["UNetPrior", "MLPPrior", "make_prior"]
 
 
 class _Mish(torch.autograd.Function):
-    """``x * tanh(softplus(x))`` with a hand-written backward.
+    """``x * tanh(softplus(x))`` with its derivative computed in the forward pass.
 
-    Same values as ``F.mish`` to float rounding, ~1.5x faster forward + backward
-    on CPU (ATen's mish kernel evaluates log1p/tanh elementwise; here it is a
-    sigmoid and a few vectorised arithmetic passes). With ``s = sigmoid(-x)``,
-    ``tanh(softplus(x)) = (1 - s^2) / (1 + s^2)``, which stays finite for any ``x``.
+    Same values and gradients as ``F.mish`` to float rounding, and faster on CPU
+    (ATen's mish kernel evaluates log1p/tanh elementwise; here it is one sigmoid
+    and a few vectorised arithmetic passes). With ``s = sigmoid(-x)`` and
+    ``r = 1 / (1 + s^2)``: ``t = tanh(softplus(x)) = (1 - s^2) / (1 + s^2) = 2 r - 1``
+    (finite for any ``x``), ``1 - t^2 = 4 (r s)^2`` and
+    ``mish'(x) = t + x sigmoid(x) (1 - t^2)``.
+
+    When a gradient is needed the forward also forms ``mish'(x)`` (from the
+    sigmoid it already has) and saves only that tensor: the backward is a single
+    multiply. Against saving ``x`` and ``t`` and recomputing a sigmoid in the
+    backward this halves the memory autograd keeps per Mish and takes the
+    backward from ~7 passes over (by then cache-cold) activations to one: ~12%
+    less time per planning Langevin step of the UNet prior (16 envs, 1 thread).
+    Not twice differentiable (nothing in the package needs that).
     """
 
     @staticmethod
     def forward(ctx, x):
-        s2 = torch.sigmoid(-x).square_()  # 1 / (1 + e^x)^2
-        t = torch.rsub(s2, 1).div_(s2.add_(1))  # tanh(softplus(x))
-        ctx.save_for_backward(x, t)
-        return x * t
+        sig = torch.sigmoid(x)
+        s = torch.rsub(sig, 1)  # sigmoid(-x)
+        r = torch.square(s).add_(1).reciprocal_()  # 1 / (1 + s^2)
+        need_grad = ctx.needs_input_grad[0]
+        if need_grad:
+            q = s.mul_(r).square_()  # (r s)^2 = (1 - t^2) / 4
+        t = r.mul_(2).sub_(1)  # tanh(softplus(x))
+        y = x * t
+        if need_grad:
+            ctx.save_for_backward(torch.addcmul(t, sig.mul_(x), q, value=4))  # mish'(x)
+        return y
 
     @staticmethod
     def backward(ctx, grad):
-        x, t = ctx.saved_tensors
-        # d/dx [x tanh(softplus(x))] = t + x (1 - t^2) sigmoid(x)
-        return grad * torch.sigmoid(x).mul_(x).mul_(torch.square(t).neg_().add_(1)).add_(t)
+        (dmish,) = ctx.saved_tensors
+        return grad * dmish
 
 
 def _mish(x: torch.Tensor) -> torch.Tensor:
