@@ -5,7 +5,8 @@
     python examples/lpt_connect_four.py --profile paper train_steps=20000   # the paper's sizes (needs a GPU)
 
 Configuration: flags for the run (below), then ``key=value`` overrides of the
-``connect-four`` preset's :class:`~torchrl_lpt.config.LPTConfig` (``hidden=64 lr=3e-4``).
+``connect-four`` preset's :class:`~torchrl_lpt.config.LPTConfig` (``hidden=64 lr=3e-4``)
+and ``dt.key=value`` overrides of the DT baseline's :class:`~torchrl_lpt.baselines.dt.DTConfig`.
 ``--profile small`` (default) shrinks the preset so that it trains on a CPU
 (:data:`SMALL`); ``--profile paper`` keeps the appendix table (3 layers, 4 heads,
 hidden 128, K=4, lr 1e-3).
@@ -13,18 +14,19 @@ hidden 128, K=4, lr 1e-3).
 Steps: (1) generate the ``torchrl_lpt/connect-four-v0`` dataset (or reuse the one in
 ``--root``: a stored dataset is reused as is, whatever its size; ``--force`` regenerates),
 (2) per seed, train discrete LPT (illegal columns masked by ``action_mask`` at play time),
-(3) play ``--games`` games against the stochastic ESPER opponent with
+and the Decision Transformer baseline on the same data (final-return specification,
+same sizes, learning rate, context and number of gradient steps as LPT), (3) play
+``--games`` games against the stochastic ESPER opponent with
 :func:`~torchrl_lpt.envs.connect_four_policies.play_games`: LPT planned for the target
-return ``y`` (default 1, a win), and the two behaviour policies of the data (specialised,
-epsilon-greedy optimal), (4) print and write ``results.md`` / ``results.json``: mean
-return and win / draw / loss rates, mean ± std over seeds.
-
-The DT baseline (``torchrl_lpt.baselines.dt``) supports continuous actions only, so it is
-not run here.
+return ``y`` (default 1, a win), DT conditioned on the same ``y`` (its most likely legal
+column, and its column sampled from the softmax), and the two behaviour policies of the
+data (specialised, epsilon-greedy optimal), (4) print and write ``results.md`` /
+``results.json``: mean return and win / draw / loss rates, mean ± std over seeds.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -38,10 +40,13 @@ from torchrl_lpt.data import TrajectoryDataset
 from torchrl_lpt.data.generators import connect_four as c4_data
 from torchrl_lpt.envs.connect_four import ConnectFourEnv
 from torchrl_lpt.envs.connect_four_policies import OptimalPolicy, SpecialisedPolicy, play_games
-from torchrl_lpt.train import best_chain, make_actor, train
+from torchrl_lpt.train import atomic_save, best_chain, make_actor, train
 
 # CPU-sized overrides of the preset (--profile small).
 SMALL = dict(hidden=64, n_heads=4, latent_dim=16, batch_size=32, langevin_steps=4, train_steps=300)
+# DT on the same footing: LPT's generator sizes, context, learning rate; ~as many action
+# predictions per batch (128 windows of K=4 steps vs 32 games of ~11 steps).
+DT_BASE = dict(n_layers=3, n_heads=4, dropout=0.1, batch_size=128, weight_decay=1e-4, warmup_ratio=0.1)
 
 
 def parse_args(argv=None):
@@ -59,11 +64,12 @@ def parse_args(argv=None):
     p.add_argument("--n-envs", type=int, default=64, help="boards played together")
     p.add_argument("--target-return", type=float, default=None, help="LPT's planning target y (default: preset, 1)")
     p.add_argument("--epsilon", type=float, default=c4_data.EPSILON, help="epsilon of the optimal behaviour policy")
-    p.add_argument("--no-behaviour", action="store_true", help="score LPT only")
+    p.add_argument("--no-behaviour", action="store_true", help="do not score the behaviour policies")
+    p.add_argument("--no-dt", action="store_true", help="do not train and score the DT baseline")
     p.add_argument("--out", default="runs/lpt_connect_four", help="output folder (checkpoints, table)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 avoids spin-waits on shared CPUs)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument("overrides", nargs="*", help="key=value overrides of the LPTConfig")
+    p.add_argument("overrides", nargs="*", help="key=value (LPTConfig) or dt.key=value (DTConfig) overrides")
     args = p.parse_args(argv)
     bad = [o for o in args.overrides if "=" not in o]
     if bad:
@@ -80,14 +86,21 @@ def load_dataset(args) -> TrajectoryDataset:
 
 
 def make_config(args):
+    """The LPT config, and the DT config matched to it (sizes, K, lr, gradient steps) unless overridden."""
+    from torchrl_lpt.baselines.dt import dt_config
+
     cfg = get_preset("connect-four")
     if args.profile == "small":
         cfg = apply_overrides(cfg, SMALL)
-    return apply_overrides(cfg, args.overrides)
+    cfg = apply_overrides(cfg, [o for o in args.overrides if not o.startswith("dt.")])
+    steps = args.train_steps or cfg.train_steps
+    dt_base = dict(DT_BASE, hidden=cfg.hidden, context_length=cfg.context_length, lr=cfg.lr, train_steps=steps,
+                   grad_clip=cfg.grad_clip)
+    return cfg, dt_config(dt_base, [o[3:] for o in args.overrides if o.startswith("dt.")])
 
 
-def lpt_env(actor, n_boards: int):
-    """ConnectFourEnv with the transforms the actor needs (``is_init`` + its per-board state)."""
+def policy_env(actor, n_boards: int):
+    """ConnectFourEnv with the transforms a sequence policy needs (``is_init`` + its per-board state)."""
     from torchrl.envs import InitTracker, TransformedEnv
 
     env = TransformedEnv(ConnectFourEnv(batch_size=[n_boards]), InitTracker())
@@ -100,14 +113,25 @@ def outcome(returns: np.ndarray) -> dict:
             "draw": float((returns == 0).mean()), "loss": float((returns < 0).mean())}
 
 
-def run_seed(seed, args, dataset, cfg, target, out: Path) -> dict:
+def run_seed(seed, args, dataset, cfg, dt_cfg, target, out: Path) -> dict:
     t0 = time.perf_counter()
     result = train(dataset, cfg, steps=args.train_steps, seed=seed, checkpoint=out / f"seed{seed}" / "checkpoint.pt",
                    progress=not args.quiet)
     train_time = time.perf_counter() - t0
     actor = make_actor(result.loss, cfg, target_return=target, init_chain=best_chain(result.chains(), dataset.returns))
     n_boards = min(args.n_envs, args.games)
-    players = {"LPT": (actor, lpt_env(actor, n_boards))}
+    players = {"LPT": (actor, policy_env(actor, n_boards))}
+    dt_time = None
+    if not args.no_dt:
+        from torchrl_lpt.baselines.dt import train_dt
+
+        t1 = time.perf_counter()
+        dt = train_dt(dataset, dt_cfg, seed=seed, progress=not args.quiet)
+        dt_time = time.perf_counter() - t1
+        atomic_save(dt.state_dict(), out / f"seed{seed}" / "dt.pt")
+        for name, sample in (("DT", False), ("DT (sampled)", True)):
+            policy = dt.policy(target, sample=sample)
+            players[name] = (policy, policy_env(policy, n_boards))
     if not args.no_behaviour:
         players["specialised"] = (SpecialisedPolicy(), None)
         players[f"optimal (eps={args.epsilon:g})"] = (OptimalPolicy(epsilon=args.epsilon), None)
@@ -120,11 +144,11 @@ def run_seed(seed, args, dataset, cfg, target, out: Path) -> dict:
         scores[name] = {**outcome(returns), "returns": returns.tolist()}
         print(f"seed {seed} {name}: return {scores[name]['return']:+.3f}, win {scores[name]['win']:.1%} "
               f"[{times[name]:.0f}s]", flush=True)
-    return {"scores": scores, "train_time_s": train_time, "eval_time_s": times,
+    return {"scores": scores, "train_time_s": train_time, "dt_train_time_s": dt_time, "eval_time_s": times,
             "final_train": result.history[-1] if result.history else {}}
 
 
-def write_table(out: Path, dataset, cfg, target, per_seed: dict, meta: dict) -> str:
+def write_table(out: Path, dataset, cfg, dt_cfg, target, per_seed: dict, meta: dict) -> str:
     methods = list(next(iter(per_seed.values()))["scores"])
     agg = {}
     for m in methods:
@@ -136,6 +160,11 @@ def write_table(out: Path, dataset, cfg, target, per_seed: dict, meta: dict) -> 
              f"LPT ({meta['profile']}: layers={cfg.n_layers} heads={cfg.n_heads} hidden={cfg.hidden} "
              f"K={cfg.context_length} latent={tuple(cfg.latent_shape)} batch={cfg.batch_size}), "
              f"{meta['train_steps']} gradient steps, target y={target:g}; {meta['games']} games per method and seed",
+             *([] if meta.get("dt") is None else
+               ["", f"DT (final-return specification, y={target:g} at every step): layers={dt_cfg.n_layers} "
+                    f"heads={dt_cfg.n_heads} hidden={dt_cfg.hidden} K={dt_cfg.context_length} lr={dt_cfg.lr:g} "
+                    f"batch={dt_cfg.batch_size} windows, {dt_cfg.train_steps} gradient steps; 'DT' plays its most "
+                    "likely legal column, 'DT (sampled)' samples it"]),
              "", "| method | return | win | draw | loss |", "| --- | --- | --- | --- | --- |"]
     for m, a in agg.items():
         lines.append(f"| {m} | {a['return_mean']:+.3f} ± {a['return_std']:.3f} | "
@@ -158,18 +187,18 @@ def main(argv=None) -> dict:
     dataset = load_dataset(args)
     if not dataset.discrete:
         raise ValueError(f"{c4_data.dataset_id()} should have discrete actions")
-    cfg = make_config(args)
+    cfg, dt_cfg = make_config(args)
     target = float(cfg.env_target if args.target_return is None else args.target_return)
     print(f"{dataset!r}\npreset {cfg.name} ({args.profile}): K={cfg.context_length} layers={cfg.n_layers} "
           f"hidden={cfg.hidden} latent={cfg.latent_shape} batch={cfg.batch_size}; target y={target:g}", flush=True)
     meta = {"profile": args.profile, "games": args.games, "train_steps": args.train_steps or cfg.train_steps,
             "dataset_steps": int(dataset.lengths.sum()), "dataset_games": len(dataset),
-            "data_seed": args.data_seed, "dt": "not run: the DT baseline supports continuous actions only"}
+            "data_seed": args.data_seed, "dt": None if args.no_dt else dataclasses.asdict(dt_cfg)}
     per_seed = {}
     for seed in args.seeds:
-        per_seed[seed] = run_seed(seed, args, dataset, cfg, target, out)
+        per_seed[seed] = run_seed(seed, args, dataset, cfg, dt_cfg, target, out)
         meta["wall_time_s"] = time.perf_counter() - t_start
-        table = write_table(out, dataset, cfg, target, per_seed, meta)  # after every seed
+        table = write_table(out, dataset, cfg, dt_cfg, target, per_seed, meta)  # after every seed
     print("\n" + table + f"\n\nwall time {time.perf_counter() - t_start:.0f}s; written to {out}/results.md, "
           "results.json")
     return {"table": table, "out": out, "per_seed": per_seed}

@@ -35,7 +35,7 @@ from torchrl_lpt.config import apply_overrides, get_preset, preset_for
 from torchrl_lpt.data import TrajectoryDataset
 from torchrl_lpt.data.generators import GENERATORS, get_generator
 from torchrl_lpt.eval import aggregate_seeds, evaluate
-from torchrl_lpt.train import best_chain, make_actor, resolve_target, train
+from torchrl_lpt.train import atomic_save, best_chain, make_actor, resolve_target, train
 
 # CPU-sized overrides of a preset (--profile small): narrower, 16-d latent tokens, small batches,
 # fewer Langevin steps for chains started from noise. The paper's sizes need a GPU.
@@ -118,17 +118,10 @@ def make_config(args, dataset_id: str):
         cfg = apply_overrides(cfg, SMALL)
     cfg = apply_overrides(cfg, lpt_over)
 
-    from torchrl_lpt.baselines.dt import DTConfig
-    from torchrl_lpt.config import parse_value
+    from torchrl_lpt.baselines.dt import dt_config
 
-    dt_kw = dict(SMALL_DT) if args.profile == "small" else {}
-    hints = {f: t for f, t in DTConfig.__annotations__.items()}
-    for item in (o[3:] for o in args.overrides if o.startswith("dt.")):
-        key, text = item.split("=", 1)
-        if key not in hints:
-            raise KeyError(f"unknown DTConfig field {key!r}; known fields: {sorted(hints)}")
-        dt_kw[key] = parse_value(text, hints[key])
-    return cfg, DTConfig(**dt_kw)
+    dt_over = [o[3:] for o in args.overrides if o.startswith("dt.")]
+    return cfg, dt_config(SMALL_DT if args.profile == "small" else None, dt_over)
 
 
 def make_logger(kind: str, out: Path, name: str):
@@ -172,7 +165,7 @@ def run_seed(seed, args, dataset, dataset_id, cfg, dt_cfg, target, make_env, out
         t1 = time.perf_counter()
         dt = train_dt(dataset, dt_cfg, seed=seed, progress=True)
         dt_time = time.perf_counter() - t1
-        torch.save(dt.state_dict(), seed_dir / "dt.pt")
+        atomic_save(dt.state_dict(), seed_dir / "dt.pt")
         scores["DT"] = evaluate(dt.policy(target), make_env, seed=seed, **eval_kw)
         print(f"seed {seed} DT: {scores['DT'].score_label} {scores['DT'].score:.1f}")
     if not args.no_plots:

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+pytest.importorskip("transformers")  # the DT baseline runs in the same script
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -32,6 +34,7 @@ def test_smoke_run_writes_table(smoke):
     _, out, result = smoke
     table = (out / "results.md").read_text()
     assert "| LPT |" in table and "| specialised |" in table and "| optimal (eps=0.01) |" in table
+    assert "| DT |" in table and "| DT (sampled) |" in table
     payload = json.loads((out / "results.json").read_text())
     assert payload["dataset"] == "torchrl_lpt/connect-four-v0" and payload["target_return"] == 1.0
     assert payload["train_steps"] == 30 and payload["games"] == 20 and payload["dataset_steps"] >= 2000
@@ -40,7 +43,8 @@ def test_smoke_run_writes_table(smoke):
     assert -1.0 <= payload["aggregate"]["LPT"]["return_mean"] <= 1.0
     w, d, l = (payload["aggregate"]["LPT"][f"{k}_mean"] for k in ("win", "draw", "loss"))
     assert w + d + l == pytest.approx(1.0)
-    assert (out / "seed0" / "checkpoint.pt").is_file()
+    assert (out / "seed0" / "checkpoint.pt").is_file() and (out / "seed0" / "dt.pt").is_file()
+    assert payload["dt"]["context_length"] == 4 and payload["dt"]["train_steps"] == 30  # matched to LPT
     assert result["table"] == table.rstrip("\n")
 
 

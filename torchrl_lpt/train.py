@@ -213,8 +213,15 @@ def save_checkpoint(path, *, loss, optimizer, scheduler, step: int, chains: dict
         "rng": torch.get_rng_state(),
         "extra": extra or {},
     }
+    return atomic_save(state, path)
+
+
+def atomic_save(obj, path) -> Path:
+    """``torch.save`` to ``PATH.tmp``, then ``os.replace`` onto ``PATH`` (a crash never leaves half a file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
+    torch.save(obj, tmp)
     os.replace(tmp, path)
     return path
 

@@ -6,6 +6,12 @@ from ``transformers``: install the ``[dt]`` extra), a ``ProbabilisticActor`` wit
 ``TanhDelta`` head, :class:`torchrl.objectives.DTLoss` (L2 on actions) and
 :class:`torchrl.modules.DecisionTransformerInferenceWrapper` (last action of the window).
 
+Discrete actions (e.g. Connect Four): the same ``DTActor`` gives one logit per action
+(out key ``logits``), trained with cross-entropy on the one-hot data actions; illegal
+actions (``action_mask``, where the data have one) are masked out of the softmax in
+training and at acting time, and the policy plays the most likely legal action
+(one-hot). TorchRL has no discrete DT loss, so that cross-entropy is ours.
+
 Final-return specification (the paper's Table 1 right / Table 2 setting): no
 step-wise rewards, so the return-to-go token is the trajectory's final return
 ``y`` at *every* step (scaled by ``return_scale``); at test time it is the target
@@ -32,7 +38,8 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.data import Unbounded
 
-__all__ = ["DTConfig", "DTNet", "make_dt_actor", "sample_windows", "DTPolicy", "DTResult", "train_dt"]
+__all__ = ["DTConfig", "dt_config", "DTNet", "make_dt_actor", "sample_windows", "discrete_dt_loss", "DTPolicy", "DTResult",
+           "train_dt"]
 
 
 @dataclass
@@ -40,7 +47,8 @@ class DTConfig:
     """Decision Transformer settings (defaults: the DT paper's D4RL ones, K=20, 3 layers, 128 wide).
 
     return_scale: return-to-go is fed as ``y / return_scale``; None takes the dataset's.
-    action_bound: actions are tanh-squashed into ``[-b, b]`` (TanhDelta).
+    action_bound: continuous actions are tanh-squashed into ``[-b, b]`` (TanhDelta);
+        unused for discrete actions.
     """
 
     hidden: int = 128
@@ -58,6 +66,30 @@ class DTConfig:
     action_bound: float = 1.0
 
 
+def dt_config(base: dict | None = None, overrides=()) -> DTConfig:
+    """A :class:`DTConfig` from ``base`` fields and ``["key=value", ...]`` overrides (command-line style).
+
+    Raises:
+        KeyError: an unknown field (the message lists the known ones).
+        ValueError: an override without ``=`` or a value of the wrong type.
+    """
+    from torchrl_lpt.config import parse_value
+
+    kw = dict(base or {})
+    hints = dict(DTConfig.__annotations__)
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"a DT override must be key=value, got {item!r}")
+        key, text = item.split("=", 1)
+        if key not in hints:
+            raise KeyError(f"unknown DTConfig field {key!r}; known fields: {sorted(hints)}")
+        kw[key] = parse_value(text, hints[key])
+    unknown = sorted(set(kw) - set(hints))
+    if unknown:
+        raise KeyError(f"unknown DTConfig field(s) {unknown}; known fields: {sorted(hints)}")
+    return DTConfig(**kw)
+
+
 def _require_transformers():
     try:
         import transformers  # noqa: F401
@@ -67,7 +99,10 @@ def _require_transformers():
 
 
 class DTNet(nn.Module):
-    """``DTActor`` on normalised inputs: ``(observation, action, return_to_go) -> param`` ``[B, K, act_dim]``."""
+    """``DTActor`` on normalised inputs: ``(observation, action, return_to_go) -> [B, K, act_dim]``.
+
+    The output is the TanhDelta parameter for continuous actions, the logits for discrete ones.
+    """
 
     def __init__(self, obs_dim: int, action_dim: int, cfg: DTConfig, *, obs_loc, obs_scale, return_scale: float):
         super().__init__()
@@ -87,9 +122,16 @@ class DTNet(nn.Module):
         return self.actor((observation - self.obs_loc) / self.obs_scale, action, return_to_go / self.return_scale)
 
 
-def make_dt_actor(net: DTNet, action_bound: float = 1.0):
-    """TorchRL's DT actor: ``ProbabilisticActor(TanhDelta)`` over :class:`DTNet` (keys observation/action/return_to_go)."""
+def make_dt_actor(net: DTNet, action_bound: float = 1.0, *, discrete: bool = False):
+    """TorchRL's DT actor over :class:`DTNet` (in keys observation / action / return_to_go).
+
+    Continuous: ``ProbabilisticActor(TanhDelta)`` writing ``action``. Discrete: a
+    ``TensorDictModule`` writing ``logits`` (:class:`DTPolicy` masks and picks the action).
+    """
     from torchrl.modules import ProbabilisticActor, TanhDelta
+
+    if discrete:
+        return TensorDictModule(net, in_keys=["observation", "action", "return_to_go"], out_keys=["logits"])
 
     module = TensorDictModule(net, in_keys=["observation", "action", "return_to_go"], out_keys=["param"])
     return ProbabilisticActor(module, in_keys=["param"], out_keys=["action"], distribution_class=TanhDelta,
@@ -100,7 +142,8 @@ def sample_windows(dataset, batch_size: int, context_length: int, generator: tor
     """``[B]`` windows of ``K`` steps (keys observation, action ``[B, K, *]``, return_to_go ``[B, K, 1]``, mask ``[B, K]``).
 
     The last step of each window is uniform over all steps of the dataset; return-to-go is the
-    trajectory's final return at every valid step (final-return specification).
+    trajectory's final return at every valid step (final-return specification). Data with an
+    ``action_mask`` also give it (``[B, K, n_actions]``, all True on padded steps).
     """
     data = dataset.data
     lengths = dataset.lengths
@@ -112,8 +155,21 @@ def sample_windows(dataset, batch_size: int, context_length: int, generator: tor
     obs = data["observation"][rows, cols] * valid[..., None]
     act = data["action"][rows, cols] * valid[..., None]
     rtg = data["return"][traj][:, None, None].expand(-1, context_length, 1) * valid[..., None]
-    return TensorDict({"observation": obs, "action": act, "return_to_go": rtg.clone(), "mask": valid},
-                      batch_size=[batch_size])
+    out = {"observation": obs, "action": act, "return_to_go": rtg.clone(), "mask": valid}
+    if "action_mask" in data.keys():
+        out["action_mask"] = data["action_mask"][rows, cols] | ~valid[..., None]
+    return TensorDict(out, batch_size=[batch_size])
+
+
+def discrete_dt_loss(actor, batch: TensorDictBase) -> torch.Tensor:
+    """Mean cross-entropy of the data actions over the valid steps (illegal actions masked out)."""
+    logits = actor(batch.select("observation", "action", "return_to_go").clone(False)).get("logits")
+    if "action_mask" in batch.keys():
+        logits = logits.masked_fill(~batch["action_mask"], float("-inf"))
+    nll = torch.nn.functional.cross_entropy(logits.flatten(0, -2), batch["action"].argmax(-1).flatten(),
+                                            reduction="none").view(batch["mask"].shape)
+    mask = batch["mask"].float()
+    return (nll * mask).sum() / mask.sum().clamp_min(1)
 
 
 class DTPolicy(TensorDictModuleBase):
@@ -127,18 +183,30 @@ class DTPolicy(TensorDictModuleBase):
         actor: the :func:`make_dt_actor` module.
         target_return: ``y`` (data units), fed as return-to-go at every step.
         context_length: ``K``. obs_dim, action_dim: sizes.
+        discrete: the actor gives logits; the policy writes the one-hot of the most likely
+            action, among the legal ones when the input has ``action_mask_key``.
+        sample: discrete only: draw the action from the (masked) softmax instead of taking the
+            most likely one (torch's global RNG). A return-conditioned policy that samples
+            mixes the behaviours whose trajectories reached ``y``, lucky ones included -- the
+            failure mode of DT under stochastic outcomes that ESPER and the LPT paper measure.
     """
 
     STATE_KEYS = ("dt_obs", "dt_action", "dt_step")
 
-    def __init__(self, actor, *, target_return: float, context_length: int, obs_dim: int, action_dim: int):
+    def __init__(self, actor, *, target_return: float, context_length: int, obs_dim: int, action_dim: int,
+                 discrete: bool = False, action_mask_key: str = "action_mask", sample: bool = False):
         super().__init__()
         from torchrl.modules import DecisionTransformerInferenceWrapper
 
         if not math.isfinite(float(target_return)):
             raise ValueError(f"target_return must be finite, got {target_return}")
         self.actor = actor
+        if sample and not discrete:
+            raise ValueError("sample=True needs discrete actions (the continuous head is deterministic)")
+        self.discrete, self.action_mask_key, self.sample = bool(discrete), action_mask_key, bool(sample)
         self.wrapper = DecisionTransformerInferenceWrapper(actor, inference_context=context_length)
+        if self.discrete:
+            self.wrapper.set_tensor_keys(out_action="logits")
         self.target_return = float(target_return)
         self.K, self.obs_dim, self.action_dim = context_length, obs_dim, action_dim
         self.in_keys = ["observation", "is_init", *self.STATE_KEYS]
@@ -178,7 +246,19 @@ class DTPolicy(TensorDictModuleBase):
         rtg = torch.full((N, self.K, 1), self.target_return) * valid[..., None]
         out = self.wrapper(TensorDict({"observation": obs_win, "action": state["dt_action"], "return_to_go": rtg},
                                       batch_size=[N]))
-        action = out.get("action")
+        if self.discrete:
+            logits = out.get("logits")  # [N, n_actions], last step of the window
+            mask = td.get(self.action_mask_key, None)
+            if mask is not None:
+                mask = mask.reshape(logits.shape).bool()
+                logits = logits.masked_fill(~mask, float("-inf"))
+            if self.sample:
+                index = torch.distributions.Categorical(logits=logits).sample()
+            else:
+                index = logits.argmax(-1)
+            action = torch.nn.functional.one_hot(index, self.action_dim).to(obs.dtype)
+        else:
+            action = out.get("action")
         td.set("action", action)
         td.set(("next", "dt_obs"), obs_win[:, 1:])
         td.set(("next", "dt_action"), torch.cat([state["dt_action"][:, 1:], action[:, None]], 1))
@@ -196,33 +276,37 @@ class DTResult:
     action_dim: int
     history: list
     wall_time: float
+    discrete: bool = False
 
-    def policy(self, target_return: float) -> DTPolicy:
+    def policy(self, target_return: float, *, sample: bool = False) -> DTPolicy:
         return DTPolicy(self.actor, target_return=target_return, context_length=self.cfg.context_length,
-                        obs_dim=self.obs_dim, action_dim=self.action_dim).eval()
+                        obs_dim=self.obs_dim, action_dim=self.action_dim, discrete=self.discrete,
+                        sample=sample).eval()
 
     def state_dict(self) -> dict:
         return {"actor": self.actor.state_dict(), "config": asdict(self.cfg), "obs_dim": self.obs_dim,
-                "action_dim": self.action_dim}
+                "action_dim": self.action_dim, "discrete": self.discrete}
 
 
 def train_dt(dataset, cfg: DTConfig | None = None, *, steps: int | None = None, seed: int = 0, logger=None,
              log_every: int = 100, progress: bool = True) -> DTResult:
-    """Train the DT baseline on a :class:`~torchrl_lpt.data.TrajectoryDataset` (continuous actions)."""
+    """Train the DT baseline on a :class:`~torchrl_lpt.data.TrajectoryDataset`.
+
+    Continuous actions: TorchRL's ``DTLoss`` (L2). Discrete actions: cross-entropy
+    (:func:`discrete_dt_loss`), illegal actions masked where the data have ``action_mask``.
+    """
     from torchrl.objectives import DTLoss
     from tqdm.auto import tqdm
 
     cfg = cfg or DTConfig()
-    if dataset.discrete:
-        raise ValueError("the DT baseline here handles continuous actions only (TanhDelta head); "
-                         f"{dataset.metadata.get('source')!r} has discrete actions")
+    discrete = bool(dataset.discrete)
     total = int(cfg.train_steps if steps is None else steps)
     torch.manual_seed(seed)
     scale = cfg.return_scale if cfg.return_scale is not None else dataset.return_scale
     net = DTNet(dataset.obs_dim, dataset.action_dim, cfg, obs_loc=dataset.obs_loc, obs_scale=dataset.obs_scale,
                 return_scale=scale)
-    actor = make_dt_actor(net, cfg.action_bound)
-    loss_module = DTLoss(actor, loss_function="l2", reduction="none")
+    actor = make_dt_actor(net, cfg.action_bound, discrete=discrete)
+    loss_module = actor if discrete else DTLoss(actor, loss_function="l2", reduction="none")
     optimizer = torch.optim.AdamW(loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     warmup = max(int(cfg.warmup_ratio * total), 1)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: min((s + 1) / warmup, 1.0))
@@ -232,9 +316,12 @@ def train_dt(dataset, cfg: DTConfig | None = None, *, steps: int | None = None, 
     bar = tqdm(range(total), desc="DT", disable=not progress, smoothing=0.05)
     for step in bar:
         batch = sample_windows(dataset, cfg.batch_size, cfg.context_length)
-        per_elem = loss_module(batch)["loss"]  # [B, K, act_dim]
-        mask = batch["mask"][..., None].expand_as(per_elem).float()
-        loss = (per_elem * mask).sum() / mask.sum().clamp_min(1)
+        if discrete:
+            loss = discrete_dt_loss(actor, batch)
+        else:
+            per_elem = loss_module(batch)["loss"]  # [B, K, act_dim]
+            mask = batch["mask"][..., None].expand_as(per_elem).float()
+            loss = (per_elem * mask).sum() / mask.sum().clamp_min(1)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(loss_module.parameters(), cfg.grad_clip)
@@ -250,4 +337,4 @@ def train_dt(dataset, cfg: DTConfig | None = None, *, steps: int | None = None, 
     bar.close()
     actor.eval()
     return DTResult(actor=actor, cfg=cfg, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, history=history,
-                    wall_time=time.perf_counter() - t0)
+                    wall_time=time.perf_counter() - t0, discrete=discrete)
