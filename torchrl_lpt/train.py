@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+from tensordict import TensorDict
 from torch import nn
 
 from .actor import LPTActor
@@ -182,18 +183,23 @@ def make_actor(loss: LPTLoss, cfg: LPTConfig, *, target_return: float, guidance_
 
 
 # ------------------------------------------------------------------------ checkpoints
+def _all_rows(rb) -> torch.Tensor:
+    return torch.arange(len(rb.storage))  # one row per trajectory (TrajectoryDataset.replay_buffer)
+
+
 def _chain_columns(rb) -> dict:
-    rows = rb.storage._storage  # the [n_traj] tensordict of TrajectoryDataset.replay_buffer
+    rows = rb.storage.get(_all_rows(rb)).select("z0_chain", "z0_chain_valid")
     return {"z0_chain": rows["z0_chain"].clone(), "z0_chain_valid": rows["z0_chain_valid"].clone()}
 
 
 def _set_chain_columns(rb, chains: dict) -> None:
-    rows = rb.storage._storage
-    if rows["z0_chain"].shape != chains["z0_chain"].shape:
+    index = _all_rows(rb)
+    expected = rb.storage.get(index[:1])["z0_chain"].shape[1:]
+    if tuple(chains["z0_chain"].shape) != (len(index), *expected):
         raise ValueError(f"checkpoint chains have shape {tuple(chains['z0_chain'].shape)}, the replay buffer "
-                         f"expects {tuple(rows['z0_chain'].shape)} (n_traj, *latent_shape)")
-    rows["z0_chain"].copy_(chains["z0_chain"])
-    rows["z0_chain_valid"].copy_(chains["z0_chain_valid"])
+                         f"expects {(len(index), *expected)} (n_traj, *latent_shape)")
+    rb.storage.set(index, TensorDict({"z0_chain": chains["z0_chain"], "z0_chain_valid": chains["z0_chain_valid"]},
+                                     batch_size=[len(index)]))
 
 
 def save_checkpoint(path, *, loss, optimizer, scheduler, step: int, chains: dict, spec: dict, cfg: LPTConfig,
