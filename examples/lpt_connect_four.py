@@ -1,6 +1,6 @@
 """Latent Plan Transformer on Connect Four (paper Sec. 4.4): data -> train -> play vs ESPER's opponent -> table.
 
-    python examples/lpt_connect_four.py                     # 20k-step data, CPU-sized model, 500 games x 3 seeds
+    python examples/lpt_connect_four.py                     # 20k-step data, CPU-sized LPT + DT, 500 games x 3 seeds
     python examples/lpt_connect_four.py --steps 50000 --train-steps 400 --seeds 0
     python examples/lpt_connect_four.py --profile paper train_steps=20000   # the paper's sizes (needs a GPU)
 
@@ -45,7 +45,7 @@ from torchrl_lpt.train import atomic_save, best_chain, make_actor, train
 # CPU-sized overrides of the preset (--profile small). return_sigma=0.1: with the preset's
 # sigma of 1 the return term is too weak at a CPU budget, the return head does not learn
 # and the plans ignore y (docs/connect_four.md has the measurement).
-SMALL = dict(hidden=64, n_heads=4, latent_dim=16, batch_size=32, langevin_steps=4, train_steps=300, return_sigma=0.1)
+SMALL = dict(hidden=64, n_heads=4, latent_dim=16, batch_size=32, langevin_steps=4, train_steps=1000, return_sigma=0.1)
 # DT on the same footing: LPT's generator sizes, context, learning rate; ~as many action
 # predictions per batch (128 windows of K=4 steps vs 32 games of ~11 steps).
 DT_BASE = dict(n_layers=3, n_heads=4, dropout=0.1, batch_size=128, weight_decay=1e-4, warmup_ratio=0.1)
