@@ -101,3 +101,27 @@ def test_reuse_and_bad_input(dataset, capsys):
         connect_four.generate("connect-four", steps=0, root=root, force=True, **FAST)
     with pytest.raises(KeyError, match="unknown Connect Four dataset"):
         connect_four.generate("connect-five", root=root)
+
+
+def test_opening_check_decodes_the_visited_positions(dataset):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/ lives at the repo root
+    from benchmarks.c4_opening_check import visited_positions
+    from torchrl_lpt.data import TrajectoryDataset
+
+    root, _ = dataset
+    ds = TrajectoryDataset.from_minari(connect_four.dataset_id(), root=root)
+    positions = visited_positions(ds, max_ply=6)
+    assert dict(positions[0]) == {(0, 0): len(ds)}  # every game starts on the empty board
+    assert sum(positions[1].values()) == len(ds)  # no game ends with the first stone
+    assert set(positions) == set(range(6))
+    for ply, counter in positions.items():
+        assert sum(counter.values()) <= len(ds)
+        for cur, mask in counter:
+            # the player to move has ply // 2 stones, all of them on the board
+            assert mask.bit_count() == ply and cur & ~mask == 0 and cur.bit_count() == ply // 2
+    # the specialised player's opening (column 6) and the optimal player's both appear at ply 1
+    first = {play_moves([c])[:2] for c in (3, 6)}
+    assert first <= set(positions[1])
