@@ -1,25 +1,12 @@
 """examples/lpt_connect_four.py end to end in a tiny configuration: data -> discrete LPT -> games -> table."""
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
+from _examples import load_example
 
 pytest.importorskip("transformers")  # the DT baseline runs in the same script
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load_example():
-    spec = importlib.util.spec_from_file_location("lpt_connect_four", ROOT / "examples" / "lpt_connect_four.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["lpt_connect_four"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-example = _load_example()
+example = load_example("lpt_connect_four")
 
 
 @pytest.fixture(scope="module")

@@ -2,26 +2,14 @@
 import importlib.util
 import json
 import shutil
-import sys
-from pathlib import Path
 
 import pytest
 import torch
+from _examples import load_example
 
 pytest.importorskip("gymnasium_robotics")
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _load_example():
-    spec = importlib.util.spec_from_file_location("lpt_d4rl", ROOT / "examples" / "lpt_d4rl.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["lpt_d4rl"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-example = _load_example()
+example = load_example("lpt_d4rl")
 HAS_TRANSFORMERS = importlib.util.find_spec("transformers") is not None
 
 
