@@ -51,7 +51,7 @@ def main(argv=None):
             torch.manual_seed(0)
             z0, z = actor.plan(64)
             with torch.no_grad():
-                pred = float(loss.return_head.module(z).mean())  # r(U(z)), data units
+                pred = float(loss.predict_return(z).mean())  # r(U(z)), data units
             r = evaluate(actor, make_env, episodes=args.episodes, n_envs=args.episodes, seed=0,
                          ref_scores=train.ref_scores, max_steps=cfg.max_episode_steps, parallel=False)
             row = {"target": t, "y": y, "w": w, "plan_return_pred": pred,

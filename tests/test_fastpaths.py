@@ -153,7 +153,7 @@ def test_sampling_freezes_parameters_and_leaves_no_gradients():
     assert all(p.requires_grad for p in loss.parameters() if p is not frozen)
 
 
-def _actor(K=5, n_layers=2, aw=None, kv_cache=True):
+def _actor(K=5, n_layers=2, aw=None, kv_cache=True, **kw):
     latent = (2, 4)
     torch.manual_seed(0)
     gen = make_trajectory_generator(3, 2, latent_shape=latent, context_length=K, hidden=16, n_layers=n_layers,
@@ -161,7 +161,7 @@ def _actor(K=5, n_layers=2, aw=None, kv_cache=True):
     for p in gen.parameters():  # weights large enough that every token visibly matters
         p.data.normal_(0, 0.3)
     return LPTActor(make_prior(latent), gen, make_return_head(latent), target_return=1.0, langevin_steps=2,
-                    kv_cache=kv_cache).eval()
+                    kv_cache=kv_cache, **kw).eval()
 
 
 def _rollout(actor, obs, resets):
@@ -240,7 +240,7 @@ def test_stale_cache_at_episode_start_changes_nothing():
 
 
 def test_state_without_plan_keys_is_completed_from_the_plan():
-    actor = _actor()
+    actor = _actor(kv_cache_in_rollout=True)  # the cache travels in the tensordict
     N = 3
     td = TensorDict({"observation": torch.randn(N, 3), "is_init": torch.ones(N, 1, dtype=torch.bool)}, [N])
     with torch.no_grad():
@@ -252,9 +252,30 @@ def test_state_without_plan_keys_is_completed_from_the_plan():
     torch.testing.assert_close(derived, full)
 
 
+def test_actor_held_cache_falls_back_to_the_window_for_envs_it_does_not_hold():
+    actor, window = _actor(), _actor(kv_cache=False)
+    window.load_state_dict(actor.state_dict())
+    N = 3
+    td = TensorDict({"observation": torch.randn(N, 3), "is_init": torch.ones(N, 1, dtype=torch.bool)}, [N])
+    with torch.no_grad():
+        out = actor(td)
+        nxt = TensorDict({k: out["next", k] for k in actor.state_keys}, [N])
+        nxt["observation"], nxt["is_init"] = torch.randn(N, 3), torch.zeros(N, 1, dtype=torch.bool)
+        ref = window(nxt.exclude("lpt_episode"))["action"]  # the window recompute, same plan and history
+        first = actor(nxt.clone())["action"]  # from the actor's cache
+        again = actor(nxt.clone())["action"]  # the same step twice: the cache row has moved on
+        other = nxt.clone()
+        other["lpt_episode"][1] += 1  # an episode the actor does not hold
+        stray = actor(other)["action"]
+    assert "lpt_kv" not in out.keys(True, True) and ("next", "lpt_kv") not in out.keys(True, True)
+    for actions in (first, again, stray):
+        torch.testing.assert_close(actions, ref, rtol=1e-5, atol=1e-6)
+
+
 def test_kv_cache_in_a_collector():
     from torchrl.collectors import Collector
     from torchrl.envs import Compose, DoubleToFloat, GymEnv, InitTracker, SerialEnv, TransformedEnv
+    from torchrl.envs.utils import ExplorationType
 
     latent = (2, 4)
     gen = make_trajectory_generator(3, 1, latent_shape=latent, context_length=4, hidden=16, n_layers=2, n_heads=2,
@@ -262,13 +283,24 @@ def test_kv_cache_in_a_collector():
     actor = LPTActor(make_prior(latent), gen, make_return_head(latent), target_return=1.0, langevin_steps=2).eval()
     make = lambda: TransformedEnv(GymEnv("Pendulum-v1"), Compose(InitTracker(), DoubleToFloat()))  # noqa: E731
     env = TransformedEnv(SerialEnv(2, make), actor.make_tensordict_primer())
-    collector = Collector(env, actor, frames_per_batch=24, total_frames=24)
+    collector = Collector(env, actor, frames_per_batch=24, total_frames=24,
+                          exploration_type=ExplorationType.DETERMINISTIC)
     batch = next(iter(collector))
     collector.shutdown()
-    assert "lpt_kv" in batch.keys() and batch["lpt_kv"].shape[-4:] == actor.kv_cache.state_shape()
+    # the cache stays in the actor: the collected batch holds only the small per-env state
+    assert not any("kv" in str(k) for k in batch.keys(True, True))
     with torch.no_grad():
         full = gen.module(batch["observation"], batch["action"], batch["next", "lpt_z"][:, 0])
     torch.testing.assert_close(batch["action"], full, rtol=1e-5, atol=1e-6)
+
+    # opt-in: the cache travels in the tensordict, and the collector stores it
+    actor = LPTActor(make_prior(latent), gen, make_return_head(latent), target_return=1.0, langevin_steps=2,
+                     kv_cache_in_rollout=True).eval()
+    env = TransformedEnv(SerialEnv(2, make), actor.make_tensordict_primer())
+    collector = Collector(env, actor, frames_per_batch=8, total_frames=8, exploration_type=ExplorationType.DETERMINISTIC)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch["lpt_kv"].shape[-4:] == actor.kv_cache.state_shape()
 
 
 def test_mish_equals_aten_mish():

@@ -1,17 +1,25 @@
 """``LPTActor``: plan ``z`` once per episode (Algorithm 2), then act with a rolling window of ``K`` steps."""
 from __future__ import annotations
 
+import itertools
+import secrets
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.utils import NestedKey
 from torchrl.data import Unbounded
+from torchrl.envs.utils import ExplorationType, exploration_type
 
-from .langevin import infer_plan
+from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS, infer_plan
 from .modules.cache import TrajectoryKVCache
+from .modules.wiring import single_in_key
 
 __all__ = ["LPTActor"]
 
 STATE_KEYS = ("lpt_z0", "lpt_z", "lpt_obs", "lpt_action", "lpt_step")
+KV_KEYS = ("lpt_kv", "lpt_zkv")  # the KV cache, in the tensordict only with kv_cache_in_rollout=True
+EPISODE_KEY = "lpt_episode"  # which episode the actor's own KV cache holds for an env
 
 
 class LPTActor(TensorDictModuleBase):
@@ -25,55 +33,98 @@ class LPTActor(TensorDictModuleBase):
     Because the generator's receptive field is exactly ``K`` steps, acting from
     this window reproduces the training-time predictions exactly.
 
-    With ``kv_cache=True`` (the default) the actor also keeps ``lpt_kv``, every
-    layer's keys and values of the last tokens (:class:`~torchrl_lpt.modules.cache.TrajectoryKVCache`),
-    and ``lpt_zkv``, the cross-attention keys/values of the plan (computed when it is
-    made), and pushes only the two new tokens ``a_{t-1}, s_t`` through the network each
-    step instead of recomputing the ``K``-step window: the same actions (to float
-    rounding) at a fraction of the cost. It reproduces the training-time
-    predictions also when ``attention_window`` gives a receptive field longer
-    than ``K`` (where the window recompute truncates at ``K`` steps). The price is
-    state size: ``n_layers * 2 * (2 max_l w_l - 1) * hidden`` floats per env, which a
-    rollout stores at every step; use ``kv_cache=False`` for very long stored rollouts.
+    **Target return.** ``y`` is read, per env, from the tensordict's ``target_return``
+    key when it is there (TorchRL's ``TargetReturn`` transform writes it; the value at the
+    episode start is the one planned for), else ``target_return`` / :meth:`set_target_return`.
+
+    **Modes.** The actor always acts with the modules in eval mode (no dropout), whatever
+    mode they are in (they share parameters with the loss, which trains them in train
+    mode), and restores their mode after. Actions are the mean (continuous) / argmax
+    (discrete) unless sampling is asked for: ``sample=True``, or ``sample=None`` (default)
+    under ``set_exploration_type(ExplorationType.RANDOM)`` -- as TorchRL's
+    ``ProbabilisticActor``, so a ``Collector`` (which sets ``RANDOM`` unless given
+    ``exploration_type=``) samples, and ``DETERMINISTIC`` / ``MODE`` / ``MEAN`` or no
+    exploration type at all (``env.rollout``) give the mean. Planning always runs its
+    Langevin chain (noise included): that is inference, not exploration.
+
+    **KV cache.** With ``kv_cache=True`` (the default) the actor keeps every layer's keys
+    and values of the last tokens (:class:`~torchrl_lpt.modules.cache.TrajectoryKVCache`)
+    and the cross-attention keys/values of the plan, and pushes only the two new tokens
+    ``a_{t-1}, s_t`` through the network each step instead of recomputing the ``K``-step
+    window: the same actions (to float rounding) at a fraction of the cost. It reproduces
+    the training-time predictions also when ``attention_window`` gives a receptive field
+    longer than ``K`` (where the window recompute truncates at ``K`` steps). The cache is
+    ``n_layers * 2 * (2 max_l w_l - 1) * hidden`` floats per env; by default it stays
+    inside the actor, one row per env of the batch it is called on, so that
+    ``env.rollout`` and collectors do not store it at every step (87 MB for 4 envs x 300
+    steps of the hopper model). The tensordict then carries ``lpt_episode``, an id telling
+    which episode the actor's row holds; an env whose episode and step the actor does not
+    hold (a state made by hand, another batch of envs in between, a tensordict acted on
+    twice) is acted from its window instead, exactly as ``kv_cache=False``, until its next
+    episode. ``kv_cache_in_rollout=True``
+    keeps the old layout: the cache travels in the tensordict as ``lpt_kv`` / ``lpt_zkv``
+    (needed to act one actor on several env batches in turn).
+
+    Acting needs the generator's incremental interface (the KV cache, or a left-padded
+    window with absolute timesteps), which keys cannot carry: ``trajectory_generator``
+    must be a ``TensorDictModule`` around a :class:`~torchrl_lpt.modules.TrajectoryGenerator`.
+    The return head is called by keys (any ``TensorDictModuleBase``, see
+    :func:`~torchrl_lpt.langevin.plan_log_prob`).
 
     Args:
         prior: ``TensorDictModule`` ``z0 -> z``.
         trajectory_generator: ``TensorDictModule`` wrapping a :class:`~torchrl_lpt.modules.TrajectoryGenerator`.
-        return_head: ``TensorDictModule`` wrapping a :class:`~torchrl_lpt.modules.ReturnHead`.
+        return_head: ``z -> return_pred`` by keys, e.g. :func:`~torchrl_lpt.modules.make_return_head`.
 
     Keyword Args:
-        target_return: desired return ``y`` (data units), scalar or one per env.
+        target_return: desired return ``y`` (data units), scalar or one per env; used where the
+            tensordict has no ``target_return`` key.
         guidance_weight: ``w`` (1 = LPT, > 1 = LPT-EI).
-        langevin_steps, langevin_step_size, langevin_noise: the planning sampler's ``N``, ``s``.
+        langevin_steps, langevin_step_size, langevin_noise: the planning sampler's ``N``, ``s``
+            (defaults: 20 steps of 0.045, the official code's; see :mod:`torchrl_lpt.langevin`).
         plan_init: ``"noise"`` (the paper) or ``"chain"`` (start from ``init_chain``,
             e.g. the stored chain of the best training trajectory, as the official code does).
         init_chain: ``[*latent_shape]`` starting point for ``plan_init="chain"``.
-        sample: sample actions (Gaussian with the generator's ``action_std`` / categorical) instead of the mean / argmax.
+        sample: True: sample actions (Gaussian with the generator's ``action_std`` /
+            categorical); False: the mean / argmax; None (default): follow the exploration type.
         kv_cache: act incrementally from a per-env key/value cache (see above). Default True.
-        observation_key, action_key, action_mask_key: env keys.
+        kv_cache_in_rollout: keep that cache in the tensordict (``lpt_kv``, ``lpt_zkv``) rather
+            than in the actor. Default False.
+        observation_key, action_key, action_mask_key, target_return_key, is_init_key: env keys
+            (nested keys fine; also :meth:`set_keys`).
     """
 
     def __init__(
         self,
         prior: TensorDictModule,
         trajectory_generator: TensorDictModule,
-        return_head: TensorDictModule,
+        return_head: TensorDictModuleBase,
         *,
         target_return: float | torch.Tensor,
         guidance_weight: float = 1.0,
-        langevin_steps: int = 100,
-        langevin_step_size: float = 0.3,
+        langevin_steps: int = PLAN_LANGEVIN_STEPS,
+        langevin_step_size: float = OFFICIAL_LANGEVIN_STEP,
         langevin_noise: bool = True,
         plan_init: str = "noise",
         init_chain: torch.Tensor | None = None,
-        sample: bool = False,
-        observation_key: str = "observation",
-        action_key: str = "action",
-        action_mask_key: str = "action_mask",
+        sample: bool | None = None,
+        observation_key: NestedKey = "observation",
+        action_key: NestedKey = "action",
+        action_mask_key: NestedKey = "action_mask",
+        target_return_key: NestedKey = "target_return",
+        is_init_key: NestedKey = "is_init",
         kv_cache: bool = True,
+        kv_cache_in_rollout: bool = False,
     ):
         super().__init__()
+        if not (isinstance(trajectory_generator, TensorDictModule) and hasattr(trajectory_generator.module, "blocks")):
+            raise TypeError(
+                "LPTActor acts through the generator's incremental interface (KV cache, left-padded window with "
+                "absolute timesteps), which keys cannot carry: trajectory_generator must be a TensorDictModule "
+                f"around a TrajectoryGenerator, got {type(trajectory_generator).__name__}; transform observations "
+                "in the env instead")
         self.prior, self.trajectory_generator, self.return_head = prior, trajectory_generator, return_head
+        self._z0_key = single_in_key(prior, "prior")
         gen = self.generator
         self.latent_shape = tuple(gen.latent_shape)
         if plan_init not in ("noise", "chain"):
@@ -88,19 +139,45 @@ class LPTActor(TensorDictModuleBase):
         self.set_target_return(target_return)
         self.guidance_weight = guidance_weight
         self.langevin_steps, self.langevin_step_size, self.langevin_noise = langevin_steps, langevin_step_size, langevin_noise
+        if sample not in (None, True, False):
+            raise ValueError(f"sample must be True, False or None (follow the exploration type), got {sample!r}")
         self.sample = sample
-        self.observation_key, self.action_key, self.action_mask_key = observation_key, action_key, action_mask_key
         self.window = gen.context_length - 1  # past steps kept besides the current one
         # the cache reads a_{t-1} from the window; with K = 1 there is none to read, which only
         # matters when a longer receptive field would still see it
         self.kv_cache = TrajectoryKVCache(gen) if kv_cache and (self.window or gen.receptive_field == 1) else None
-        self.state_keys = STATE_KEYS + (("lpt_kv", "lpt_zkv") if self.kv_cache is not None else ())
-        self.in_keys = [observation_key, "is_init", *self.state_keys]
-        self.out_keys = [action_key, *[("next", k) for k in self.state_keys]]
+        self.kv_cache_in_rollout = bool(kv_cache_in_rollout)
+        if self.kv_cache is None:
+            self.state_keys = STATE_KEYS
+        else:
+            self.state_keys = STATE_KEYS + (KV_KEYS if self.kv_cache_in_rollout else (EPISODE_KEY,))
+        self._rows = None  # the actor-held KV cache: (kv [N, ...], zkv [N, ...], episode id [N], its step [N])
+        self._episodes = itertools.count(secrets.randbits(40) << 20)  # ids unlikely to clash across actors
+        self._keys = dict(observation=observation_key, action=action_key, action_mask=action_mask_key,
+                          target_return=target_return_key, is_init=is_init_key)
+        self._set_io_keys()
+
+    # -- keys ------------------------------------------------------------------
+    def set_keys(self, **keys: NestedKey) -> "LPTActor":
+        """Rename env keys: ``observation``, ``action``, ``action_mask``, ``target_return``, ``is_init``."""
+        unknown = sorted(set(keys) - set(self._keys))
+        if unknown:
+            raise ValueError(f"LPTActor.set_keys: unknown {unknown}; accepted: {sorted(self._keys)}")
+        self._keys.update(keys)
+        self._set_io_keys()
+        return self
+
+    def _set_io_keys(self) -> None:
+        k = self._keys
+        self.observation_key, self.action_key, self.action_mask_key = k["observation"], k["action"], k["action_mask"]
+        self.target_return_key, self.is_init_key = k["target_return"], k["is_init"]
+        self.in_keys = [self.observation_key, self.is_init_key, *self.state_keys]
+        self.out_keys = [self.action_key, *[("next", s) for s in self.state_keys]]
 
     @property
     def generator(self):
-        return getattr(self.trajectory_generator, "module", self.trajectory_generator)
+        """The :class:`~torchrl_lpt.modules.TrajectoryGenerator` the actor steps."""
+        return self.trajectory_generator.module
 
     def set_target_return(self, target_return) -> None:
         """Change ``y`` (takes effect at the next episode start)."""
@@ -118,9 +195,11 @@ class LPTActor(TensorDictModuleBase):
             "lpt_action": Unbounded(shape=(self.window, gen.action_dim)),
             "lpt_step": Unbounded(shape=(1,), dtype=torch.int64),
         }
-        if self.kv_cache is not None:
+        if self.kv_cache is not None and self.kv_cache_in_rollout:
             specs["lpt_kv"] = Unbounded(shape=self.kv_cache.state_shape())
             specs["lpt_zkv"] = Unbounded(shape=self.kv_cache.latent_shape())
+        elif self.kv_cache is not None:
+            specs[EPISODE_KEY] = Unbounded(shape=(1,), dtype=torch.int64)
         return specs
 
     def make_tensordict_primer(self):
@@ -138,18 +217,47 @@ class LPTActor(TensorDictModuleBase):
         if self.init_chain is not None:
             z0_init = self.init_chain.to(device).expand(n, *self.latent_shape).clone()
         with torch.enable_grad():
-            z0 = infer_plan(self.prior, self.return_head.module if hasattr(self.return_head, "module") else self.return_head,
-                            y, self.latent_shape, guidance_weight=self.guidance_weight, n_steps=self.langevin_steps,
-                            step_size=self.langevin_step_size, noise=self.langevin_noise, z0_init=z0_init)
+            z0 = infer_plan(self.prior, self.return_head, y, self.latent_shape, guidance_weight=self.guidance_weight,
+                            n_steps=self.langevin_steps, step_size=self.langevin_step_size, noise=self.langevin_noise,
+                            z0_init=z0_init)
         with torch.no_grad():
-            z = self.prior(TensorDict({self.prior.in_keys[0]: z0}, batch_size=[n]))[self.prior.out_keys[0]]
+            z = self.prior(TensorDict({self._z0_key: z0}, batch_size=[n]))[self.prior.out_keys[-1]]
         return z0, z
+
+    def _sampling(self) -> bool:
+        if self.sample is not None:
+            return self.sample
+        return exploration_type() == ExplorationType.RANDOM
+
+    def _targets(self, td: TensorDictBase, idx: torch.Tensor, device) -> torch.Tensor:
+        """``y`` ``[len(idx)]`` for the envs ``idx``: the tensordict's ``target_return`` if present."""
+        y = td.get(self.target_return_key, None)
+        if y is not None:
+            y = y.reshape(td.shape[0], -1)[:, 0][idx].float()
+            if not torch.isfinite(y).all():
+                raise ValueError(f"LPTActor: {self.target_return_key!r} is not finite for envs {idx.tolist()}: {y.tolist()}")
+            return y.to(device)
+        y = self.target_return.to(device)
+        return y.expand(len(idx)) if y.ndim == 0 else y.reshape(-1)[idx]
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if "is_init" not in tensordict.keys():
-            raise KeyError("LPTActor needs 'is_init': append torchrl.envs.InitTracker() to the env "
+        if self.is_init_key not in tensordict.keys(True):
+            raise KeyError(f"LPTActor needs {self.is_init_key!r}: append torchrl.envs.InitTracker() to the env "
                            "(and actor.make_tensordict_primer() for its per-env state)")
+        modules = (self.prior, self.trajectory_generator, self.return_head)
+        modes = [m.training for m in modules]
+        try:
+            for m, mode in zip(modules, modes):
+                if mode:
+                    m.eval()  # acting is inference: no dropout, whatever the loss left the modules in
+            return self._act(tensordict)
+        finally:
+            for m, mode in zip(modules, modes):
+                if mode:
+                    m.train()
+
+    def _act(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch_shape = tensordict.batch_size
         td = tensordict.reshape(-1) if len(batch_shape) != 1 else tensordict
         obs = td.get(self.observation_key).float()
@@ -159,42 +267,46 @@ class LPTActor(TensorDictModuleBase):
             raise ValueError(f"LPTActor: {self.observation_key!r} has {obs.shape[-1]} features, the model was "
                              f"trained on {gen.obs_dim}")
         state = {k: td.get(k, None) for k in self.state_keys}
-        derive_zkv = self.kv_cache is not None and state["lpt_zkv"] is None  # a state given without it
+        in_td_cache = self.kv_cache is not None and self.kv_cache_in_rollout
+        derive_zkv = in_td_cache and state["lpt_zkv"] is None  # a state given without it
         if any(v is None for v in state.values()):
             for key, spec in self.state_specs().items():
                 if state[key] is None:
                     state[key] = spec.zero((N,)).to(device)
-        is_init = td.get("is_init").reshape(N).bool()
+        is_init = td.get(self.is_init_key).reshape(N).bool()
         # the plan is passed on to "next" as a copy: root and next never share a tensor
         z0, z = state["lpt_z0"].clone(), state["lpt_z"].clone()
         past_obs, past_act, step = state["lpt_obs"], state["lpt_action"], state["lpt_step"]
-        zkv = None
-        if self.kv_cache is not None:
+        zkv, kv, episode, held, held_step = None, None, None, None, None
+        if in_td_cache:
             zkv = self.kv_cache.latent_kv(z) if derive_zkv else state["lpt_zkv"].clone()
+            kv = state["lpt_kv"]
+        elif self.kv_cache is not None:
+            kv, zkv, held, held_step = self._held_rows(N, device)
+            episode = state[EPISODE_KEY].reshape(N).clone()
         if is_init.any():
             past_obs, past_act, step = past_obs.clone(), past_act.clone(), step.clone()  # the input keeps its state
             idx = is_init.nonzero().squeeze(-1)
-            y = self.target_return.to(device)
-            new_z0, new_z = self.plan(len(idx), y if y.ndim == 0 else y.reshape(-1)[idx], device)
+            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device)
             z0[idx], z[idx] = new_z0, new_z
             past_obs[idx], past_act[idx], step[idx] = 0.0, 0.0, 0
             if zkv is not None:
                 zkv[idx] = self.kv_cache.latent_kv(new_z)
+            if episode is not None:
+                episode[idx] = torch.tensor([next(self._episodes) for _ in range(len(idx))], device=device)
+                held[idx], held_step[idx] = episode[idx], 0
 
-        new_kv = None
+        pred, new_kv = None, None
         if self.kv_cache is not None:
             # a reset env's stale cache needs no clearing: its step counter (now 0) masks it
             prev_action = past_act[:, -1] if self.window else torch.zeros(N, gen.action_dim, device=device)
-            pred, new_kv = self.kv_cache.step(obs, prev_action, step.reshape(N), state["lpt_kv"], zkv)
-        else:
-            # window of the last K steps, left-padded at the episode start: [N, K, *]
-            obs_win = torch.cat([past_obs, obs[:, None]], 1)
-            act_win = torch.cat([past_act, torch.zeros(N, 1, gen.action_dim, device=device)], 1)
-            K = obs_win.shape[1]
-            t = step.reshape(N, 1)
-            timestep = t - (K - 1) + torch.arange(K, device=device)  # [N, K]
-            valid = timestep >= 0
-            pred = gen(obs_win, act_win, z, timestep=timestep.clamp_min(0), valid=valid)[:, -1]
+            pred, new_kv = self.kv_cache.step(obs, prev_action, step.reshape(N), kv, zkv)
+        # envs whose cache row the actor does not hold at this step (another episode, or a step
+        # acted already: the same tensordict given twice)
+        stray = None if episode is None else (episode != held) | (held_step != step.reshape(N))
+        if pred is None or (stray is not None and stray.any()):
+            window_pred = self._window_action(obs, past_obs, past_act, step, z)
+            pred = window_pred if pred is None else torch.where(stray[:, None], window_pred, pred)
         action = self._select(pred, td.get(self.action_mask_key, None))
 
         td.set(self.action_key, action)
@@ -204,23 +316,49 @@ class LPTActor(TensorDictModuleBase):
             "lpt_action": torch.cat([past_act, action[:, None]], 1)[:, 1:],
             "lpt_step": step + 1,
         }
-        if new_kv is not None:
+        if in_td_cache:
             new_state["lpt_kv"], new_state["lpt_zkv"] = new_kv, zkv
+        elif episode is not None:
+            if stray.any():  # their new cache rows are not theirs: window acting for the rest of the episode
+                held = torch.where(stray, torch.full_like(held, -1), held)
+            self._rows = (new_kv, zkv, held, step.reshape(N) + 1)
+            new_state[EPISODE_KEY] = episode.reshape(N, 1)
         for key, value in new_state.items():
             td.set(("next", key), value)
         if len(batch_shape) != 1:
             tensordict.update(td.reshape(batch_shape))
         return tensordict
 
+    def _held_rows(self, N: int, device):
+        """The actor-held cache for ``N`` envs: ``(kv, zkv, episode id, step)`` per row; fresh rows hold none."""
+        rows = self._rows
+        if rows is None or rows[0].shape[0] != N or rows[0].device != torch.device(device):
+            kv = torch.zeros(N, *self.kv_cache.state_shape(), device=device)
+            zkv = torch.zeros(N, *self.kv_cache.latent_shape(), device=device)
+            none = torch.full((N,), -1, dtype=torch.int64, device=device)
+            return kv, zkv, none, none.clone()
+        kv, zkv, held, held_step = rows
+        return kv, zkv.clone(), held.clone(), held_step.clone()
+
+    def _window_action(self, obs, past_obs, past_act, step, z) -> torch.Tensor:
+        """The prediction from the window of the last ``K`` steps, left-padded at the episode start: ``[N, act]``."""
+        N, device, gen = obs.shape[0], obs.device, self.generator
+        obs_win = torch.cat([past_obs, obs[:, None]], 1)
+        act_win = torch.cat([past_act, torch.zeros(N, 1, gen.action_dim, device=device)], 1)
+        K = obs_win.shape[1]
+        timestep = step.reshape(N, 1) - (K - 1) + torch.arange(K, device=device)  # [N, K]
+        valid = timestep >= 0
+        return gen(obs_win, act_win, z, timestep=timestep.clamp_min(0), valid=valid)[:, -1]
+
     def _select(self, pred: torch.Tensor, action_mask: torch.Tensor | None) -> torch.Tensor:
         gen = self.generator
+        sample = self._sampling()
         if not gen.discrete:
-            if not self.sample:
+            if not sample:
                 return pred
             action = pred + gen.action_std * torch.randn_like(pred)
             return torch.maximum(torch.minimum(action, gen.action_high), gen.action_low) if gen.squash else action
         if action_mask is not None:
             pred = pred.masked_fill(~action_mask.reshape(pred.shape).bool(), float("-inf"))
-        idx = torch.distributions.Categorical(logits=pred).sample() if self.sample else pred.argmax(-1)
+        idx = torch.distributions.Categorical(logits=pred).sample() if sample else pred.argmax(-1)
         return torch.nn.functional.one_hot(idx, gen.action_dim).to(pred.dtype)
-

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field, fields, replace
 __all__ = ["LPTConfig", "PRESETS", "get_preset", "preset_for", "fit_horizon", "env_spec_fields", "apply_overrides",
            "parse_value"]
 
-OFFICIAL_LANGEVIN_STEP = 0.3**2 / 2  # the tables' 0.3 in the official parametrisation
+from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS  # noqa: E402  (one definition)
 
 
 @dataclass
@@ -120,7 +120,7 @@ class LPTConfig:
     # planning
     env_target: float | None = None
     return_scale: float | None = None
-    plan_langevin_steps: int = 20
+    plan_langevin_steps: int = PLAN_LANGEVIN_STEPS
     plan_step_size: float = OFFICIAL_LANGEVIN_STEP
     plan_init: str = "chain"
     guidance_weight: float = 1.0

@@ -86,18 +86,19 @@ class PlanDiagnostics:
                 f"own posterior {d.posterior_gain_top:+.4f} nats/step")
 
 
-def _module(m):
-    return getattr(m, "module", m)
+def crop_batch(batch: TensorDictBase, mask_key="mask", step_keys=None) -> TensorDictBase:
+    """A shallow copy of a padded batch of trajectories ``[B, H_max, ...]`` cut to its longest one.
 
-
-def crop_batch(batch: TensorDictBase, mask_key="mask") -> TensorDictBase:
-    """A shallow copy of a padded batch of trajectories ``[B, H_max, ...]`` cut to its longest one."""
+    ``step_keys`` (keys with a time dim 1; nested keys fine) defaults to the contract's
+    :data:`~torchrl_lpt.data.sampling.STEP_KEYS`.
+    """
     from .data.sampling import STEP_KEYS
 
     longest = int(batch.get(mask_key).sum(-1).max())
     out = batch.clone(False)
-    for key in STEP_KEYS:
-        if key in out.keys():
+    present = set(out.keys(True))
+    for key in STEP_KEYS if step_keys is None else step_keys:
+        if key in present:
             out.set(key, out.get(key)[:, :longest])
     return out
 
@@ -108,20 +109,15 @@ def action_log_prob_per_step(loss, batch: TensorDictBase, z: torch.Tensor,
 
     Constants of the likelihood are dropped, so only differences are meaningful.
     """
-    k = loss.tensor_keys
-    gen = _module(loss.trajectory_generator)
-    obs, action = batch.get(k.observation), batch.get(k.action)
-    mask = batch.get(k.mask).bool() if steps is None else steps
-    action_mask = batch.get(k.action_mask, None)
+    mask = batch.get(loss.tensor_keys.mask).bool() if steps is None else steps
     with torch.no_grad():
-        lp = gen.step_log_prob(gen(obs, action, z), action, mask, action_mask)  # [B, T]
+        lp = loss.action_log_prob_steps(batch, z, mask)  # [B, T], through the modules' keys
     return lp.sum(-1) / mask.sum(-1).clamp_min(1)
 
 
 def _z(loss, z0: torch.Tensor) -> torch.Tensor:
-    prior = loss.prior
     with torch.no_grad():
-        return prior(TensorDict({prior.in_keys[0]: z0}, batch_size=z0.shape[:1]))[prior.out_keys[0]]
+        return loss.latent(z0)
 
 
 def posterior_chains(loss, batch: TensorDictBase, *, n_chains: int = 2, n_steps: int = 30,
@@ -183,14 +179,15 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     if not math.isfinite(float(target_return)):
         raise ValueError(f"target_return must be finite, got {target_return!r}")
     g = torch.Generator().manual_seed(seed)
-    batch = crop_batch(trajectories.exclude(loss.tensor_keys.chain, loss.tensor_keys.chain_valid))
+    k = loss.tensor_keys
+    step_keys = (k.observation, k.action, k.action_mask, k.mask)
+    batch = crop_batch(trajectories.exclude(k.chain, k.chain_valid), k.mask, step_keys)
     y = batch.get(loss.tensor_keys.return_).float().reshape(B)
     if top is None:
         top = batch[torch.argsort(y, descending=True)[: max(2, B // 4)]]
     else:
-        top = crop_batch(top.exclude(loss.tensor_keys.chain, loss.tensor_keys.chain_valid))
-    head = _module(loss.return_head)
-    gen = _module(loss.trajectory_generator)
+        top = crop_batch(top.exclude(k.chain, k.chain_valid), k.mask, step_keys)
+    gen = loss.action_likelihood
 
     z0_post, e_start, e_end = posterior_chains(loss, batch, n_chains=n_chains, n_steps=posterior_steps, generator=g)
     z_post = _z(loss, z0_post[0])
@@ -218,15 +215,16 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     z_top = _z(loss, z0_top[0])
     init = None if plan_init is None else plan_init.expand(n_top, *loss.latent_shape).clone()
     with torch.enable_grad():
-        z0_plan = infer_plan(loss.prior, head, torch.full((n_top,), float(target_return)), loss.latent_shape,
+        z0_plan = infer_plan(loss.prior, loss.return_head, torch.full((n_top,), float(target_return)), loss.latent_shape,
+                             return_pred_key=k.return_pred,
                              guidance_weight=guidance_weight, n_steps=plan_steps,
                              step_size=plan_step_size or loss.langevin_step_size, z0_init=init, generator=g)
     z_plan = _z(loss, z0_plan)
     z_prior_top = _z(loss, torch.randn(z0_plan.shape, generator=g))
     lp_top_prior = action_log_prob_per_step(loss, top, z_prior_top)
     with torch.no_grad():
-        plan_pred = head(z_plan).mean()
-        top_pred = head(z_top).mean()
+        plan_pred = loss.predict_return(z_plan).mean()
+        top_pred = loss.predict_return(z_top).mean()
     return PlanDiagnostics(
         n_traj=B,
         info_gain=float((lp_own - lp_prior).mean()),

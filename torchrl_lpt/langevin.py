@@ -5,6 +5,13 @@
 Gradients are taken with respect to ``z0`` only (``torch.autograd.grad`` on
 ``z0``: parameters accumulate nothing) and no graph is kept across steps.
 
+Step size: ``s`` is the paper's, in the update above. The paper's tables say "0.3",
+which is the official code's step in its own parametrisation
+``z0 <- z0 + s'^2/2 grad + s' eps``; the same update here is ``s = 0.3^2 / 2 = 0.045``
+(:data:`OFFICIAL_LANGEVIN_STEP`), the default of :class:`~torchrl_lpt.LPTLoss`,
+:func:`infer_plan`, :class:`~torchrl_lpt.LPTActor` and the presets. Planning takes
+:data:`PLAN_LANGEVIN_STEPS` = 20 steps (official code).
+
 Targets ``log pi``:
 
 * learning, ``log p(z0 | tau, y)`` = ``log p0(z0) + log p_gamma(y | U(z0)) +
@@ -21,9 +28,15 @@ from typing import Callable, Iterator
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from .modules.wiring import find_part, output_key, single_in_key
 
 __all__ = ["langevin_sample", "LangevinResult", "standard_normal_log_prob", "plan_log_prob", "infer_plan",
-           "check_plan_target", "MAX_TARGET_SCALES"]
+           "check_plan_target", "MAX_TARGET_SCALES", "OFFICIAL_LANGEVIN_STEP", "PLAN_LANGEVIN_STEPS"]
+
+OFFICIAL_LANGEVIN_STEP = 0.3**2 / 2  # the tables' 0.3 in the official parametrisation: s = 0.045
+PLAN_LANGEVIN_STEPS = 20  # Algorithm 2's N (official code)
 
 # A planning target farther than this many return scales from return_loc is beyond any data the
 # return head was fit on (official scales put data returns within a few units); its guidance
@@ -124,16 +137,32 @@ def plan_log_prob(
     y: torch.Tensor,
     guidance_weight: float = 1.0,
     *,
-    z0_key: str = "z0",
-    z_key: str = "z",
+    z0_key: NestedKey | None = None,
+    z_key: NestedKey = "z",
+    return_pred_key: NestedKey | None = None,
 ) -> Callable[[torch.Tensor], torch.Tensor]:
     """Planning target ``z0 -> log p0(z0) + w * log p_gamma(y | U_alpha(z0))``, ``[B]``.
 
     Args:
-        prior: ``TensorDictModule`` ``z0_key -> z_key``.
-        return_head: module with ``log_prob(y, z) -> [B]`` (e.g. :class:`ReturnHead`).
+        prior: ``TensorDictModule`` ``z0 -> z``.
+        return_head: a ``TensorDictModuleBase`` reading the prior's latent and writing
+            ``return_pred_key`` (default: its last out-key), with a
+            ``prediction_log_prob(return_pred, y)`` part inside (e.g. :func:`make_return_head`,
+            or a ``TensorDictSequential`` around a :class:`ReturnHead`): it is run by keys.
+            A plain module with ``log_prob(y, z) -> [B]`` also works (then ``z_key`` is the
+            prior's output read).
         y: ``[B]`` desired returns (data units).
     """
+    z0_key = single_in_key(prior, "prior") if z0_key is None else z0_key
+    if isinstance(return_head, TensorDictModuleBase):
+        likelihood = find_part(return_head, "prediction_log_prob", "return_head", "the return likelihood")
+        pred_key = output_key(return_head, return_pred_key, "return_head")
+
+        def log_prob(z0: torch.Tensor) -> torch.Tensor:
+            td = return_head(prior(TensorDict({z0_key: z0}, batch_size=z0.shape[:1])))
+            return standard_normal_log_prob(z0) + guidance_weight * likelihood.prediction_log_prob(td.get(pred_key), y)
+
+        return log_prob
 
     def log_prob(z0: torch.Tensor) -> torch.Tensor:
         z = prior(TensorDict({z0_key: z0}, batch_size=z0.shape[:1]))[z_key]
@@ -166,13 +195,17 @@ def infer_plan(
     latent_shape,
     *,
     guidance_weight: float = 1.0,
-    n_steps: int = 100,
-    step_size: float = 0.3,
+    n_steps: int = PLAN_LANGEVIN_STEPS,
+    step_size: float = OFFICIAL_LANGEVIN_STEP,
     noise: bool = True,
     z0_init: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
+    return_pred_key: NestedKey | None = None,
 ) -> torch.Tensor:
     """Algorithm 2's plan: ``z0 ~ p(z0 | y)^w`` by Langevin, from noise or ``z0_init``. Returns ``[B, *latent_shape]``.
+
+    ``return_head`` as in :func:`plan_log_prob`. ``z0`` is made in the dtype of the
+    prior's parameters (float64 after ``.double()``).
 
     Raises:
         ValueError: a target ``y`` ``[B]`` (data units) that is not finite or is more than
@@ -180,15 +213,21 @@ def infer_plan(
             (:func:`check_plan_target`).
         FloatingPointError: the chain left the floating-point range (step size too large).
     """
-    y = torch.as_tensor(y, dtype=torch.float32).reshape(-1)
-    loc, scale = getattr(return_head, "return_loc", None), getattr(return_head, "return_scale", None)
+    dtype = next((p.dtype for p in prior.parameters()), None) or next(
+        (p.dtype for p in return_head.parameters()), torch.get_default_dtype())
+    y = torch.as_tensor(y).to(dtype).reshape(-1)
+    try:
+        part = find_part(return_head, "return_loc", "return_head", "")
+        loc, scale = part.return_loc, getattr(part, "return_scale", None)
+    except TypeError:
+        loc = scale = None
     if loc is not None and scale is not None:
         check_plan_target(y, float(loc), float(scale))
     else:
         check_plan_target(y, 0.0, float("inf"))  # finiteness only: the head's normalisation is unknown
     if z0_init is None:
-        z0_init = torch.randn((y.shape[0], *latent_shape), generator=generator, device=y.device)
-    target = plan_log_prob(prior, return_head, y.to(z0_init.device), guidance_weight)
+        z0_init = torch.randn((y.shape[0], *latent_shape), generator=generator, device=y.device, dtype=dtype)
+    target = plan_log_prob(prior, return_head, y.to(z0_init.device), guidance_weight, return_pred_key=return_pred_key)
     with frozen_parameters(prior, return_head):
         z0 = langevin_sample(target, z0_init, n_steps=n_steps, step_size=step_size, noise=noise,
                              generator=generator).z0

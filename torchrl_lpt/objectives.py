@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -9,9 +10,23 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from .langevin import LangevinResult, frozen_parameters, langevin_sample, standard_normal_log_prob
+from .langevin import OFFICIAL_LANGEVIN_STEP, frozen_parameters, langevin_sample, standard_normal_log_prob
+from .modules.wiring import find_part, latent_key, single_in_key
 
 __all__ = ["LPTLoss"]
+
+REDUCTIONS = ("mean", "sum", "none")
+
+
+class _Batch(NamedTuple):
+    """What one forward reads from the input, validated once."""
+
+    modules_td: TensorDictBase  # [B]: the entries the modules read, under the keys they read
+    action: torch.Tensor  # [B, T, action_dim], the likelihood's target
+    y: torch.Tensor  # [B]
+    mask: torch.Tensor | None  # [B, T] bool
+    action_mask: torch.Tensor | None
+    n_valid: torch.Tensor  # number of valid steps in the batch (a 0-dim tensor: no host sync)
 
 
 def _check_right_padded(mask: torch.Tensor, key) -> None:
@@ -49,25 +64,44 @@ class LPTLoss(LossModule):
     posterior target is the exact ``log p0(z0) + log p_gamma(y|z) + sum_t log
     p_beta(a_t|...,z)`` over *all* valid steps.
 
+    The three modules are called through tensordicts, wired by their keys: the
+    loss writes ``z0`` under the prior's one in-key, the prior writes the latent
+    that the generator and the return head read, and the loss reads their outputs
+    ``action_pred`` / ``return_pred`` (:attr:`tensor_keys`). The modules read the
+    batch's entries under their own in-keys; a module key that is the default name of a
+    loss key (``"observation"``, ``"action"``, ``"action_mask"``) and is not in the batch
+    reads the remapped key, so ``loss.set_keys(observation=("agent", "obs"))`` alone
+    works with modules built with default keys. Any ``TensorDictModuleBase`` fits (a
+    ``TensorDictSequential`` with a normalisation in front, a flow prior, ...), as long
+    as it contains the likelihood: a ``step_log_prob`` part in the generator and a
+    ``prediction_log_prob`` part in the return head (:mod:`torchrl_lpt.modules.wiring`).
+    One fast path keeps a method interface: with a plain ``TensorDictModule`` around a
+    module with ``log_prob_fn`` (:class:`~torchrl_lpt.modules.TrajectoryGenerator`),
+    the sampler computes the ``z``-independent prefix of the generator once per batch.
+
     Args:
         prior: ``TensorDictModule`` ``z0 -> z`` (e.g. :func:`~torchrl_lpt.modules.make_prior`).
-        trajectory_generator: ``TensorDictModule`` wrapping a module with
-            ``log_prob(observation, action, z, mask, action_mask) -> [B]`` and
-            ``latent_shape`` (e.g. :func:`~torchrl_lpt.modules.make_trajectory_generator`).
-        return_head: ``TensorDictModule`` wrapping a module with ``log_prob(y, z) -> [B]``.
+        trajectory_generator: ``(observation, action, z) -> action_pred`` by keys
+            (e.g. :func:`~torchrl_lpt.modules.make_trajectory_generator`).
+        return_head: ``z -> return_pred`` by keys (e.g. :func:`~torchrl_lpt.modules.make_return_head`).
 
     Keyword Args:
         langevin_steps (int): ``N`` for chains started from noise. Default 15 (paper).
         langevin_steps_persistent (int): ``N`` for chains warm-started from their
             stored state. Default 2 (paper).
         langevin_step_size (float): ``s`` of the paper's update ``z + s grad + sqrt(2s) eps``.
-            Default 0.3, the number in the paper's tables; note the official code
-            applies it as ``z + s^2/2 grad + s eps``, i.e. ``s = 0.045`` in this
-            update, which is what the presets in :mod:`torchrl_lpt.config` use.
+            Default 0.045 (:data:`~torchrl_lpt.langevin.OFFICIAL_LANGEVIN_STEP`): the tables'
+            0.3 is the official code's step in ``z + s^2/2 grad + s eps``, i.e. ``0.3^2 / 2`` here.
         langevin_noise (bool): add the Langevin noise. Default True.
         langevin_grad_clip (float, optional): per-chain gradient norm clip in the sampler.
         return_weight (float): weight of ``loss_return``. Default 0.25 (official code).
-        check_inputs (bool): validate shapes, keys and finiteness. Default True.
+        reduction (str): ``"mean"`` (default), ``"sum"`` or ``"none"``, as in TorchRL's losses.
+            ``"none"`` returns a ``[B]`` tensordict of per-trajectory terms:
+            ``loss_action[i] = -sum_t log p_beta(a_{i,t}) / mean_length`` (every step weighs the
+            same, so its mean over the batch is the ``"mean"`` loss and its sum the ``"sum"``
+            loss), ``loss_return[i] = -return_weight * log p_gamma(y_i | z_i)`` and the
+            diagnostics per trajectory.
+        check_inputs (bool): validate shapes, keys and finiteness (host syncs). Default True.
 
     Examples:
         >>> import torch
@@ -88,7 +122,7 @@ class LPTLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Tensordict keys read by the loss (change them with ``loss.set_keys(...)``).
+        """Tensordict keys read and written by the loss (change them with ``loss.set_keys(...)``).
 
         Attributes:
             observation: ``[B, T, obs_dim]``. Defaults to ``"observation"``.
@@ -100,6 +134,8 @@ class LPTLoss(LossModule):
             chain: persistent chain ``[B, *latent_shape]``, optional. Defaults to ``"z0_chain"``.
             chain_valid: ``[B]`` bool, whether ``chain`` holds a state. Defaults to ``"z0_chain_valid"``.
             z0: output key of the sampled ``z0``. Defaults to ``"z0"``.
+            action_pred: the generator's output read by the loss. Defaults to ``"action_pred"``.
+            return_pred: the return head's output read by the loss. Defaults to ``"return_pred"``.
         """
 
         observation: NestedKey = "observation"
@@ -111,6 +147,8 @@ class LPTLoss(LossModule):
         chain: NestedKey = "z0_chain"
         chain_valid: NestedKey = "z0_chain_valid"
         z0: NestedKey = "z0"
+        action_pred: NestedKey = "action_pred"
+        return_pred: NestedKey = "return_pred"
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -123,25 +161,36 @@ class LPTLoss(LossModule):
         *,
         langevin_steps: int = 15,
         langevin_steps_persistent: int = 2,
-        langevin_step_size: float = 0.3,
+        langevin_step_size: float = OFFICIAL_LANGEVIN_STEP,
         langevin_noise: bool = True,
         langevin_grad_clip: float | None = None,
         return_weight: float = 0.25,
+        reduction: str | None = None,
         check_inputs: bool = True,
     ):
         super().__init__()
-        for name, m in (("trajectory_generator", trajectory_generator), ("return_head", return_head)):
-            if not hasattr(getattr(m, "module", m), "log_prob"):
-                raise TypeError(f"{name} must wrap a module with a log_prob method, got {type(m).__name__}")
+        # references to parts of the modules, not registered again (the state_dict stays the modules')
+        object.__setattr__(self, "action_likelihood", find_part(
+            trajectory_generator, "step_log_prob", "trajectory_generator",
+            "the action log_prob: step_log_prob(action_pred, action, mask, action_mask)"))
+        object.__setattr__(self, "return_likelihood", find_part(
+            return_head, "prediction_log_prob", "return_head", "the return log_prob: prediction_log_prob(return_pred, y)"))
         self.prior = prior
         self.trajectory_generator = trajectory_generator
         self.return_head = return_head
-        self.latent_shape = tuple(self._generator.latent_shape)
+        self._z0_key = single_in_key(prior, "prior")
+        self._latent_key = latent_key(prior, trajectory_generator, "trajectory_generator")
+        latent_key(prior, return_head, "return_head")
+        self.latent_shape = tuple(self.action_likelihood.latent_shape)
         if langevin_steps < 1 or langevin_steps_persistent < 0:
             raise ValueError(
                 f"langevin_steps must be >= 1 and langevin_steps_persistent >= 0, "
                 f"got {langevin_steps}, {langevin_steps_persistent}"
             )
+        reduction = "mean" if reduction is None else reduction
+        if reduction not in REDUCTIONS:
+            raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
+        self.reduction = reduction
         self.langevin_steps = langevin_steps
         self.langevin_steps_persistent = langevin_steps_persistent
         self.langevin_step_size = langevin_step_size
@@ -152,11 +201,12 @@ class LPTLoss(LossModule):
 
     @property
     def _generator(self):
-        return getattr(self.trajectory_generator, "module", self.trajectory_generator)
+        """The generator's likelihood part (backward-compatible name)."""
+        return self.action_likelihood
 
     @property
     def _return_head(self):
-        return getattr(self.return_head, "module", self.return_head)
+        return self.return_likelihood
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -168,18 +218,54 @@ class LPTLoss(LossModule):
 
     @property
     def out_keys(self):
-        return ["loss_action", "loss_return", "energy_before", "energy_after", "return_error", self.tensor_keys.z0]
+        if "_out_keys_apparent" in self.__dict__:  # select_out_keys
+            return self.__dict__["_out_keys_apparent"]
+        return ["loss_action", "loss_return", "energy_before", "energy_after", "return_error", self.tensor_keys.z0,
+                self.tensor_keys.traj_index]
+
+    @out_keys.setter
+    def out_keys(self, value):
+        self.__dict__["_out_keys_apparent"] = list(value)
+
+    def reset_out_keys(self):
+        super().reset_out_keys()
+        self.__dict__.pop("_out_keys_apparent", None)
+        return self
 
     # ------------------------------------------------------------------
     def _z(self, z0: torch.Tensor) -> torch.Tensor:
-        return self.prior(TensorDict({self.prior.in_keys[0]: z0}, batch_size=z0.shape[:1]))[self.prior.out_keys[0]]
+        """``U_alpha(z0)`` through the prior's keys."""
+        td = self.prior(TensorDict({self._z0_key: z0}, batch_size=z0.shape[:1]))
+        return td.get(self._latent_key)
 
-    def _read(self, td: TensorDictBase):
+    def _dtype(self) -> torch.dtype:
+        return next((p.dtype for p in self.parameters()), torch.get_default_dtype())
+
+    def _modules_td(self, td: TensorDictBase) -> TensorDictBase:
+        """The entries the generator and return head read, under their in-keys (see the class docstring)."""
+        k, default = self.tensor_keys, self.default_keys()
+        alias = {getattr(default, f): getattr(k, f) for f in ("observation", "action", "action_mask")}
+        produced = set(self.prior.out_keys) | {self._z0_key}
+        out = TensorDict({}, batch_size=td.batch_size[:1], device=td.device)
+        present = set(td.keys(True))
+        for module in (self.trajectory_generator, self.return_head):
+            for key in module.in_keys:
+                if key in produced or key in out.keys(True):
+                    continue
+                source = key if key in present else alias.get(key)
+                if source is None or source not in present:
+                    raise KeyError(f"LPTLoss: {type(module).__name__} reads {key!r}, which the batch lacks; the batch "
+                                   f"has {sorted(map(str, present))}")
+                out.set(key, td.get(source))
+        return out
+
+    def _read(self, td: TensorDictBase) -> _Batch:
         k = self.tensor_keys
-        missing = [key for key in (k.observation, k.action, k.return_) if key not in td.keys(True)]
+        present = set(td.keys(True))
+        missing = [key for key in (k.observation, k.action, k.return_) if key not in present]
         if missing:
             raise KeyError(
-                f"LPTLoss: input tensordict lacks {missing}; it has {sorted(map(str, td.keys(True)))}. "
+                f"LPTLoss: input tensordict lacks {missing}; it has {sorted(map(str, present))}. "
                 "Remap names with loss.set_keys(observation=..., action=..., return_=...)."
             )
         obs, action, y = td.get(k.observation), td.get(k.action), td.get(k.return_)
@@ -205,15 +291,20 @@ class LPTLoss(LossModule):
                 raise ValueError(f"LPTLoss: {k.mask!r} must be [B, T]={tuple(obs.shape[:2])}, got {tuple(mask.shape)}")
             if mask is not None:
                 _check_right_padded(mask.bool(), k.mask)
-            self._generator._check(obs, action)
+            check = getattr(self.action_likelihood, "_check", None)
+            if check is not None and type(self.trajectory_generator) is TensorDictModule:
+                check(obs, action)  # raw data goes straight into the generator: its shapes must fit
         if mask is not None:
             mask = mask.bool()
-        return obs, action, y.float(), mask, action_mask
+            n_valid = mask.sum().clamp_min(1)
+        else:
+            n_valid = torch.tensor(obs.shape[0] * obs.shape[1], device=obs.device)
+        return _Batch(self._modules_td(td), action, y.to(self._dtype()), mask, action_mask, n_valid)
 
     def _initial_chains(self, td: TensorDictBase, B: int, device):
         """Warm start from stored chains where valid; noise elsewhere. Returns (z_init, n_steps per sample)."""
         k = self.tensor_keys
-        noise = torch.randn((B, *self.latent_shape), device=device)
+        noise = torch.randn((B, *self.latent_shape), device=device, dtype=self._dtype())
         chain = td.get(k.chain, None)
         if chain is None:
             return noise, None
@@ -222,28 +313,69 @@ class LPTLoss(LossModule):
         if self.check_inputs and chain.shape != (B, *self.latent_shape):
             raise ValueError(f"LPTLoss: {k.chain!r} must be [B, *latent_shape]={(B, *self.latent_shape)}, got {tuple(chain.shape)}")
         view = (B,) + (1,) * len(self.latent_shape)
-        z_init = torch.where(valid.view(view), chain.to(noise.dtype), noise)
+        z_init = torch.where(valid.view(view), chain.to(device=device, dtype=noise.dtype), noise)
         steps = torch.where(valid, self.langevin_steps_persistent, self.langevin_steps)
         return z_init, steps
 
-    def log_posterior(self, tensordict: TensorDictBase):
-        """The sampler's target ``z0 -> log p(z0 | tau, y)`` (up to a constant), ``[B]``, for this batch."""
-        obs, action, y, mask, action_mask = self._read(tensordict)
-        gen, ret = self._generator, self._return_head
-        if hasattr(gen, "log_prob_fn"):
-            # z -> sum_t log p_beta; the generator computes its z-independent part once
-            trajectory_log_prob = gen.log_prob_fn(obs, action, mask, action_mask)
-        else:
-            def trajectory_log_prob(z):
-                return gen.log_prob(obs, action, z, mask, action_mask)
+    # -- the modules, by keys ------------------------------------------------
+    def _action_log_prob(self, batch: _Batch, z0: torch.Tensor) -> torch.Tensor:
+        """``sum_t log p_beta(a_t | ..., U(z0))`` ``[B]``: prior and generator run on ``batch.modules_td``."""
+        td = batch.modules_td
+        td.set(self._z0_key, z0)
+        self.trajectory_generator(self.prior(td))
+        pred = self._get_output(td, self.tensor_keys.action_pred, self.trajectory_generator, "trajectory_generator")
+        return self.action_likelihood.step_log_prob(pred, batch.action, batch.mask, batch.action_mask).sum(-1)
+
+    def _return_log_prob(self, batch: _Batch, z0: torch.Tensor | None = None):
+        """``(log p_gamma(y | z), return_pred)``, each ``[B]``; ``z0=None``: the latent already in ``modules_td``."""
+        td = batch.modules_td
+        if z0 is not None:
+            td.set(self._z0_key, z0)
+            self.prior(td)
+        self.return_head(td)
+        pred = self._get_output(td, self.tensor_keys.return_pred, self.return_head, "return_head")
+        if pred.ndim == 2 and pred.shape[-1] == 1:
+            pred = pred.squeeze(-1)
+        return self.return_likelihood.prediction_log_prob(pred, batch.y), pred
+
+    @staticmethod
+    def _get_output(td, key, module, role):
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(f"LPTLoss: {role} wrote no {key!r} (its out_keys are {list(module.out_keys)}); "
+                           f"set the loss key: loss.set_keys({'action_pred' if role.startswith('traj') else 'return_pred'}=...)")
+        return value
+
+    def _target(self, batch: _Batch):
+        """The sampler's target ``z0 -> log p(z0 | tau, y)`` ``[B]`` (up to a constant)."""
+        gen = self.trajectory_generator
+        fast = type(gen) is TensorDictModule and hasattr(gen.module, "log_prob_fn") and len(gen.in_keys) == 3 \
+            and gen.in_keys[2] == self._latent_key
+        if fast:
+            # the documented fast path: the generator computes its z-independent part once
+            td = batch.modules_td
+            trajectory_log_prob = gen.module.log_prob_fn(td.get(gen.in_keys[0]), td.get(gen.in_keys[1]),
+                                                         batch.mask, batch.action_mask)
+
+            def log_prob(z0: torch.Tensor) -> torch.Tensor:
+                td.set(self._z0_key, z0)
+                self.prior(td)
+                return (standard_normal_log_prob(z0) + self._return_log_prob(batch)[0]
+                        + trajectory_log_prob(td.get(self._latent_key)))
+
+            return log_prob
 
         def log_prob(z0: torch.Tensor) -> torch.Tensor:
-            z = self._z(z0)
-            return standard_normal_log_prob(z0) + ret.log_prob(y, z) + trajectory_log_prob(z)
+            lp_action = self._action_log_prob(batch, z0)  # runs the prior: the latent is in modules_td
+            return standard_normal_log_prob(z0) + self._return_log_prob(batch)[0] + lp_action
 
         return log_prob
 
-    def sample_posterior(self, tensordict: TensorDictBase):
+    def log_posterior(self, tensordict: TensorDictBase):
+        """The sampler's target ``z0 -> log p(z0 | tau, y)`` (up to a constant), ``[B]``, for this batch."""
+        return self._target(self._read(tensordict))
+
+    def sample_posterior(self, tensordict: TensorDictBase, *, _batch: _Batch | None = None):
         """Langevin ``z0 ~ p(z0 | tau, y)`` from the batch's chains (or noise). Returns a :class:`LangevinResult`.
 
         The modules run in eval mode while sampling (no dropout), so the target is
@@ -252,9 +384,10 @@ class LPTLoss(LossModule):
         needs gradients for ``z0`` only, and autograd then keeps no tensors for
         parameter gradients.
         """
-        B = tensordict.batch_size[0] if tensordict.batch_dims else tensordict.get(self.tensor_keys.observation).shape[0]
-        device = tensordict.get(self.tensor_keys.observation).device
-        z_init, steps = self._initial_chains(tensordict, B, device)
+        batch = self._read(tensordict) if _batch is None else _batch
+        B = batch.action.shape[0]
+        z_init, steps = self._initial_chains(tensordict, B, batch.action.device)
+        # a host sync, and a torch.compile graph break: the loop length depends on the chains' state
         n_steps = self.langevin_steps if steps is None else int(steps.max())
         modules = (self.prior, self.trajectory_generator, self.return_head)
         modes = [m.training for m in modules]
@@ -263,7 +396,7 @@ class LPTLoss(LossModule):
                 m.eval()
             with frozen_parameters(*modules):
                 return langevin_sample(
-                    self.log_posterior(tensordict),
+                    self._target(batch),
                     z_init,
                     n_steps=n_steps,
                     step_size=self.langevin_step_size,
@@ -277,29 +410,68 @@ class LPTLoss(LossModule):
                 m.train(mode)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs, action, y, mask, action_mask = self._read(tensordict)
-        gen, ret = self._generator, self._return_head
-        sample = self.sample_posterior(tensordict)
+        batch = self._read(tensordict)
+        sample = self.sample_posterior(tensordict, _batch=batch)
         z0 = sample.z0  # detached: Algorithm 1 takes the MLE step at the sampled z0
 
-        z = self._z(z0)
-        lp_action = gen.log_prob(obs, action, z, mask, action_mask)  # [B]
-        lp_return = ret.log_prob(y, z)  # [B]
-        n_valid = mask.sum().clamp_min(1) if mask is not None else torch.tensor(float(obs.shape[0] * obs.shape[1]))
-        with torch.no_grad():
-            return_error = (ret(z) - y).abs().mean()
-        out = TensorDict(
-            {
-                "loss_action": -lp_action.sum() / n_valid,
-                "loss_return": -self.return_weight * lp_return.mean(),
-                "energy_before": -sample.log_prob_init.mean(),
-                "energy_after": -sample.log_prob_final.mean(),
-                "return_error": return_error,
-                self.tensor_keys.z0: z0,
-            },
-            batch_size=[],
-        )
+        lp_action = self._action_log_prob(batch, z0)  # [B]
+        lp_return, return_pred = self._return_log_prob(batch)  # [B]; the latent of z0 is in modules_td
+        B = lp_action.shape[0]
+        return_error = (return_pred.detach() - batch.y).abs()
+        energy_before, energy_after = -sample.log_prob_init, -sample.log_prob_final
+        if self.reduction == "none":
+            terms = {"loss_action": -lp_action * (B / batch.n_valid), "loss_return": -self.return_weight * lp_return,
+                     "energy_before": energy_before, "energy_after": energy_after, "return_error": return_error}
+            batch_size = [B]
+        else:
+            scale = B if self.reduction == "sum" else 1
+            terms = {"loss_action": -lp_action.sum() * (scale / batch.n_valid),
+                     "loss_return": -self.return_weight * (lp_return.sum() if scale != 1 else lp_return.mean()),
+                     "energy_before": energy_before.mean(), "energy_after": energy_after.mean(),
+                     "return_error": return_error.mean()}
+            batch_size = []
+        out = TensorDict({**terms, self.tensor_keys.z0: z0}, batch_size=batch_size)
         traj_index = tensordict.get(self.tensor_keys.traj_index, None)
         if traj_index is not None:
             out.set(self.tensor_keys.traj_index, traj_index)
         return out
+
+    # -- the modules at a given latent (diagnostics, plots) ---------------------
+    def latent(self, z0: torch.Tensor) -> torch.Tensor:
+        """``z = U_alpha(z0)`` ``[B, *latent_shape]``, through the prior's keys."""
+        return self._z(z0)
+
+    def action_log_prob_steps(self, tensordict: TensorDictBase, z: torch.Tensor,
+                              mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``log p_beta(a_t | ..., z)`` per step ``[B, T]`` of the batch at the latent ``z`` (0 off ``mask``).
+
+        ``mask`` defaults to the batch's; constants of the likelihood are dropped.
+        """
+        batch = self._read(tensordict)
+        td = batch.modules_td
+        td.set(self._latent_key, z)
+        self.trajectory_generator(td)
+        pred = self._get_output(td, self.tensor_keys.action_pred, self.trajectory_generator, "trajectory_generator")
+        return self.action_likelihood.step_log_prob(pred, batch.action, batch.mask if mask is None else mask,
+                                                    batch.action_mask)
+
+    def predict_return(self, z: torch.Tensor) -> torch.Tensor:
+        """The return head's prediction ``r_gamma(z)`` ``[B]`` (data units), through its keys."""
+        td = self.return_head(TensorDict({self._latent_key: z}, batch_size=z.shape[:1]))
+        pred = self._get_output(td, self.tensor_keys.return_pred, self.return_head, "return_head")
+        return pred.squeeze(-1) if pred.ndim == 2 and pred.shape[-1] == 1 else pred
+
+    # -- persistent chains ----------------------------------------------------
+    def write_back_chains(self, replay_buffer, sample: TensorDictBase, out: TensorDictBase | torch.Tensor, *,
+                          index_key: NestedKey = "index") -> None:
+        """Store this loss's sampled ``z0`` into the chain columns of the rows ``sample`` came from.
+
+        The keys are the loss's: ``z0`` is read from ``out`` under ``tensor_keys.z0`` and
+        written to ``tensor_keys.chain`` / ``tensor_keys.chain_valid`` (nested keys fine).
+        See :func:`torchrl_lpt.write_back_chains`.
+        """
+        from .chains import write_back_chains
+
+        k = self.tensor_keys
+        write_back_chains(replay_buffer, sample, out, index_key=index_key, chain_key=k.chain, valid_key=k.chain_valid,
+                          z0_key=k.z0)

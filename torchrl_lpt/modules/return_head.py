@@ -56,7 +56,18 @@ class ReturnHead(nn.Module):
 
     def log_prob(self, y: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """``log N(normalize(y); r_gamma(z), sigma^2)``, ``[B]``."""
-        err = (self.normalize(y) - self.predict_normalized(z)) / self.sigma
+        return self._gaussian(self.normalize(y) - self.predict_normalized(z))
+
+    def prediction_log_prob(self, return_pred: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The same likelihood from this head's output ``return_pred`` ``[B]`` (data units), ``[B]``.
+
+        What :class:`~torchrl_lpt.LPTLoss` and planning call after running the head by keys
+        (``z -> return_pred``), so that modules in front of the head take part.
+        """
+        return self._gaussian(self.normalize(y) - self.normalize(return_pred))
+
+    def _gaussian(self, diff: torch.Tensor) -> torch.Tensor:
+        err = diff / self.sigma
         return -0.5 * err.pow(2) - math.log(self.sigma) - 0.5 * math.log(2 * math.pi)
 
 
