@@ -63,18 +63,19 @@ class CropToLongest(Transform):
 
     Keyword Args:
         length_key: ``[B]`` valid lengths. Default ``"length"``.
-        step_keys: keys whose dim 1 is time. Default :data:`STEP_KEYS`.
+        step_keys: keys whose dim 1 is time (nested keys fine). Default :data:`STEP_KEYS`.
     """
 
-    def __init__(self, *, length_key: str = "length", step_keys=STEP_KEYS):
+    def __init__(self, *, length_key="length", step_keys=STEP_KEYS):
         super().__init__(in_keys=[], out_keys=[])
         self.length_key = length_key
         self.step_keys = tuple(step_keys)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         longest = int(tensordict.get(self.length_key).max())
+        present = set(tensordict.keys(True))  # nested step keys too, e.g. ("agent", "obs")
         for key in self.step_keys:
-            if key in tensordict.keys():
+            if key in present:
                 tensordict.set(key, tensordict.get(key)[:, :longest])
         return tensordict
 

@@ -172,14 +172,27 @@ class TrajectoryDataset:
         return cls.from_episodes(episodes, n_actions=n_actions, source=dataset_id, metadata=metadata, **kwargs)
 
     @classmethod
-    def from_ted(cls, data, *, episode_key=None, observation_keys=("observation",), discrete: bool | None = None,
-                 n_actions: int | None = None, drop_incomplete: bool = False, **kwargs) -> "TrajectoryDataset":
-        """Build from TED transitions: a collector's output or a replay buffer of them.
+    def from_ted(cls, data, *, episode_key=None, traj_key=None, observation_keys=("observation",),
+                 action_key="action", reward_key=("next", "reward"), done_keys=None, action_mask_key="action_mask",
+                 discrete: bool | None = None, n_actions: int | None = None, drop_incomplete: bool = False,
+                 **kwargs) -> "TrajectoryDataset":
+        """Build from TorchRL's step-wise data, in one call: ``[N]`` or ``[B, T]`` TED tensordicts
+        (a collector's output, ``env.rollout``), a TorchRL replay buffer (any sampler, e.g.
+        ``SliceSampler``; read whole) or its storage.
 
-        See :func:`~torchrl_lpt.data.sources.episodes_from_ted` for the arguments;
+        Whole episodes become trajectory-return rows (``.data``, the keys of docs/contracts.md);
+        LPT needs whole trajectories because ``y`` is the return of the whole trajectory and the
+        posterior of ``z`` sums the likelihood of all its steps (docs/contracts.md).
+        See :func:`~torchrl_lpt.data.sources.episodes_from_ted` for the arguments
+        (``traj_key``: the episode id, as ``SliceSampler`` names it; ``done_keys``);
         ``**kwargs`` go to :meth:`from_episodes`.
         """
-        episodes, n_actions = episodes_from_ted(data, episode_key=episode_key, observation_keys=observation_keys,
+        from .sources import DONE_KEYS
+
+        episodes, n_actions = episodes_from_ted(data, episode_key=episode_key, traj_key=traj_key,
+                                                observation_keys=observation_keys, action_key=action_key,
+                                                reward_key=reward_key, done_keys=DONE_KEYS if done_keys is None
+                                                else done_keys, action_mask_key=action_mask_key,
                                                 discrete=discrete, n_actions=n_actions,
                                                 drop_incomplete=drop_incomplete)
         kwargs.setdefault("source", "TED data")
