@@ -88,11 +88,13 @@ def _views(qkv: torch.Tensor, n_heads: int, head: int, blk: int, query_step: int
     h = h3 // 3
     hd = h // n_heads
     nwin = B * Lp // blk - 1
-    rs = qkv.stride(1)  # row stride (3h for a contiguous qkv)
-    base = qkv.storage_offset() + head * hd
-    q = qkv.as_strided((nwin, blk // query_step, hd), (blk * rs, query_step * rs, 1), base + blk * rs)
-    k = qkv.as_strided((nwin, 2 * blk, hd), (blk * rs, rs, 1), base + h)
-    v = qkv.as_strided((nwin, 2 * blk, hd), (blk * rs, rs, 1), base + 2 * h)
+    rows = qkv.view(B * Lp, h3)  # contiguous: every slice below is a view, no copy
+    c = head * hd
+    q = rows[blk:, c:c + hd].view(nwin, blk, hd)[:, ::query_step]  # own block's queries
+    # windows of 2 blocks (previous, own) every block: overlapping views, (nwin, 2 blk, hd);
+    # unfold rather than as_strided, which would need the storage offset (a torch.compile graph break)
+    k = rows[:, h + c:h + c + hd].unfold(0, 2 * blk, blk).transpose(1, 2)
+    v = rows[:, 2 * h + c:2 * h + c + hd].unfold(0, 2 * blk, blk).transpose(1, 2)
     return q, k, v
 
 
