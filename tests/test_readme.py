@@ -14,6 +14,28 @@ def test_quick_start_runs():
     assert {"loss_action", "loss_return", "z0"} <= set(out.keys())
     stored = namespace["rb"].storage[namespace["sample"]["index"]]
     assert stored["z0_chain_valid"].all()
+    assert "traj_index" in out.keys()
+
+
+def _block(title: str) -> str:
+    readme = (ROOT / "README.md").read_text()
+    return re.search(rf"### {title}.*?```python\n(.*?)```", readme, re.S).group(1)
+
+
+def test_torchrl_style_loop_runs():
+    namespace: dict = {}
+    exec(compile(_block("Your own loop"), "README loop", "exec"), namespace)
+    out, rb, sample = namespace["out"], namespace["rb"], namespace["sample"]
+    assert out.batch_size == sample.batch_size  # reduction="none"
+    assert rb.storage[sample["index"]]["lpt", "chain_valid"].all()  # nested chain columns written
+
+
+def test_acting_snippet_runs():
+    namespace: dict = {}
+    exec(compile(_block("Acting"), "README acting", "exec"), namespace)
+    rollout, batch = namespace["rollout"], namespace["batch"]
+    assert rollout.shape == (2, 50) and batch.numel() == 100
+    assert not any("kv" in str(k) for k in batch.keys(True, True))
 
 
 def test_ci_runs_the_readme_test_command():
