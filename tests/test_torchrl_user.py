@@ -265,3 +265,30 @@ def test_actor_plans_for_the_target_in_the_tensordict_per_env():
         actor(td)
     with pytest.raises(ValueError, match="unknown"):
         actor.set_keys(obs="x")
+
+
+def test_replan_now_keeps_the_window_and_the_step():
+    torch.manual_seed(0)
+    actor, window = _actor(), _actor(kv_cache=False)
+    for p in actor.trajectory_generator.parameters():  # weights large enough that the plan visibly matters
+        p.data.normal_(0, 0.3)
+    window.load_state_dict(actor.state_dict())
+    N = 3
+    td = TensorDict({"observation": torch.randn(N, 3), "is_init": torch.ones(N, 1, dtype=torch.bool)}, [N])
+    state = None
+    for t in range(4):  # a few steps into the episode
+        out = actor(td if state is None else state)
+        state = TensorDict({k: out["next", k] for k in actor.state_keys}, [N])
+        state["observation"], state["is_init"] = torch.randn(N, 3), torch.zeros(N, 1, dtype=torch.bool)
+    state["lpt_replan"] = torch.tensor([[False], [True], [False]])
+    state["target_return"] = torch.tensor([[0.0], [2.0], [0.0]])
+    out = actor(state.clone())
+    nxt = out["next"]
+    assert torch.equal(nxt["lpt_z"][[0, 2]], state["lpt_z"][[0, 2]])  # the others keep their plan
+    assert not torch.allclose(nxt["lpt_z"][1], state["lpt_z"][1])
+    assert nxt["lpt_step"].flatten().tolist() == [5, 5, 5]  # no env started over
+    assert torch.equal(nxt["lpt_obs"][:, :-1], state["lpt_obs"][:, 1:])  # the window goes on
+    # the replanned env acts under its new plan from its whole window (the old plan's cache is dropped)
+    replanned = state.exclude("lpt_replan", "target_return", "lpt_episode")
+    replanned["lpt_z0"], replanned["lpt_z"] = nxt["lpt_z0"], nxt["lpt_z"]
+    torch.testing.assert_close(out["action"], window(replanned)["action"], rtol=1e-5, atol=1e-6)

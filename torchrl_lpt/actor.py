@@ -36,6 +36,10 @@ class LPTActor(TensorDictModuleBase):
     **Target return.** ``y`` is read, per env, from the tensordict's ``target_return``
     key when it is there (TorchRL's ``TargetReturn`` transform writes it; the value at the
     episode start is the one planned for), else ``target_return`` / :meth:`set_target_return`.
+    An env whose ``lpt_replan`` entry (bool, optional) is True gets a new plan for its
+    current target and keeps its window and step counter (``is_init`` replans and clears
+    them); with the actor-held KV cache it is acted from its window for the rest of the
+    episode (the cached keys/values were computed under the old plan).
 
     **Modes.** The actor always acts with the modules in eval mode (no dropout), whatever
     mode they are in (they share parameters with the loss, which trains them in train
@@ -90,8 +94,8 @@ class LPTActor(TensorDictModuleBase):
         kv_cache: act incrementally from a per-env key/value cache (see above). Default True.
         kv_cache_in_rollout: keep that cache in the tensordict (``lpt_kv``, ``lpt_zkv``) rather
             than in the actor. Default False.
-        observation_key, action_key, action_mask_key, target_return_key, is_init_key: env keys
-            (nested keys fine; also :meth:`set_keys`).
+        observation_key, action_key, action_mask_key, target_return_key, is_init_key, replan_key: env
+            keys (nested keys fine; also :meth:`set_keys`).
     """
 
     def __init__(
@@ -113,6 +117,7 @@ class LPTActor(TensorDictModuleBase):
         action_mask_key: NestedKey = "action_mask",
         target_return_key: NestedKey = "target_return",
         is_init_key: NestedKey = "is_init",
+        replan_key: NestedKey = "lpt_replan",
         kv_cache: bool = True,
         kv_cache_in_rollout: bool = False,
     ):
@@ -154,12 +159,12 @@ class LPTActor(TensorDictModuleBase):
         self._rows = None  # the actor-held KV cache: (kv [N, ...], zkv [N, ...], episode id [N], its step [N])
         self._episodes = itertools.count(secrets.randbits(40) << 20)  # ids unlikely to clash across actors
         self._keys = dict(observation=observation_key, action=action_key, action_mask=action_mask_key,
-                          target_return=target_return_key, is_init=is_init_key)
+                          target_return=target_return_key, is_init=is_init_key, replan=replan_key)
         self._set_io_keys()
 
     # -- keys ------------------------------------------------------------------
     def set_keys(self, **keys: NestedKey) -> "LPTActor":
-        """Rename env keys: ``observation``, ``action``, ``action_mask``, ``target_return``, ``is_init``."""
+        """Rename env keys: ``observation``, ``action``, ``action_mask``, ``target_return``, ``is_init``, ``replan``."""
         unknown = sorted(set(keys) - set(self._keys))
         if unknown:
             raise ValueError(f"LPTActor.set_keys: unknown {unknown}; accepted: {sorted(self._keys)}")
@@ -170,7 +175,7 @@ class LPTActor(TensorDictModuleBase):
     def _set_io_keys(self) -> None:
         k = self._keys
         self.observation_key, self.action_key, self.action_mask_key = k["observation"], k["action"], k["action_mask"]
-        self.target_return_key, self.is_init_key = k["target_return"], k["is_init"]
+        self.target_return_key, self.is_init_key, self.replan_key = k["target_return"], k["is_init"], k["replan"]
         self.in_keys = [self.observation_key, self.is_init_key, *self.state_keys]
         self.out_keys = [self.action_key, *[("next", s) for s in self.state_keys]]
 
@@ -295,6 +300,21 @@ class LPTActor(TensorDictModuleBase):
             if episode is not None:
                 episode[idx] = torch.tensor([next(self._episodes) for _ in range(len(idx))], device=device)
                 held[idx], held_step[idx] = episode[idx], 0
+        replan = td.get(self.replan_key, None)
+        replan = None if replan is None else replan.reshape(N).bool() & ~is_init
+        if replan is not None and replan.any():
+            # a new plan, same episode: the window and the step counter stay
+            if in_td_cache:
+                raise ValueError(f"LPTActor: {self.replan_key!r} with kv_cache_in_rollout=True: the cache in the "
+                                 "tensordict was computed under the old plan; use the actor-held cache (default) "
+                                 "or kv_cache=False")
+            idx = replan.nonzero().squeeze(-1)
+            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device)
+            z0[idx], z[idx] = new_z0, new_z
+            if zkv is not None:
+                zkv[idx] = self.kv_cache.latent_kv(new_z)
+            if held is not None:
+                held[idx] = -1  # its cached keys/values belong to the old plan: the window from now on
 
         pred, new_kv = None, None
         if self.kv_cache is not None:
