@@ -13,7 +13,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS, infer_plan
 from .modules.cache import TrajectoryKVCache
-from .modules.wiring import single_in_key
+from .modules.wiring import latent_key, single_in_key
 
 __all__ = ["LPTActor"]
 
@@ -130,6 +130,7 @@ class LPTActor(TensorDictModuleBase):
                 "in the env instead")
         self.prior, self.trajectory_generator, self.return_head = prior, trajectory_generator, return_head
         self._z0_key = single_in_key(prior, "prior")
+        self._latent_key = latent_key(prior, trajectory_generator, "trajectory_generator")
         gen = self.generator
         self.latent_shape = tuple(gen.latent_shape)
         if plan_init not in ("noise", "chain"):
@@ -226,7 +227,7 @@ class LPTActor(TensorDictModuleBase):
                             n_steps=self.langevin_steps, step_size=self.langevin_step_size, noise=self.langevin_noise,
                             z0_init=z0_init)
         with torch.no_grad():
-            z = self.prior(TensorDict({self._z0_key: z0}, batch_size=[n]))[self.prior.out_keys[-1]]
+            z = self.prior(TensorDict({self._z0_key: z0}, batch_size=[n])).get(self._latent_key)
         return z0, z
 
     def _sampling(self) -> bool:
