@@ -292,3 +292,31 @@ def test_replan_now_keeps_the_window_and_the_step():
     replanned = state.exclude("lpt_replan", "target_return", "lpt_episode")
     replanned["lpt_z0"], replanned["lpt_z"] = nxt["lpt_z0"], nxt["lpt_z"]
     torch.testing.assert_close(out["action"], window(replanned)["action"], rtol=1e-5, atol=1e-6)
+
+
+def test_bad_input_names_the_problem():
+    from torchrl_lpt import write_back_chains
+    gen = make_trajectory_generator(3, 1, in_keys=[OBS, ACT, "z"], latent_shape=LATENT, context_length=2, hidden=8,
+                                    n_layers=1, n_heads=1, max_timestep=16)
+    head = TensorDictModule(ReturnHead(LATENT, hidden=8), ["z"], ["return_pred"])
+    loss = LPTLoss(make_prior(LATENT, "identity"), gen, head, langevin_steps=1)
+    loss.set_keys(observation=OBS, action=("agent", "action"))  # the generator reads ("agent", "act")
+    td = TensorDict({OBS: torch.randn(2, 4, 3), ("agent", "action"): torch.randn(2, 4, 1), "return": torch.randn(2)},
+                    [2])
+    with pytest.raises(KeyError, match=r"trajectory_generator reads .*agent.*act.*which the batch lacks"):
+        loss(td)
+    with pytest.raises(KeyError, match="no 'z0_new'"):
+        write_back_chains(None, TensorDict({"index": torch.arange(2)}, [2]), TensorDict({"z0": torch.zeros(2)}, [2]),
+                          z0_key="z0_new")
+    with pytest.raises(TypeError, match="TensorDictModule around a TrajectoryGenerator"):
+        LPTActor(make_prior(LATENT), TensorDictSequential(gen), head, target_return=0.0)
+    actor = _actor(kv_cache_in_rollout=True)
+    td = TensorDict({"observation": torch.randn(2, 3), "is_init": torch.tensor([[True], [False]]),
+                     "lpt_replan": torch.ones(2, 1, dtype=torch.bool)}, [2])
+    with pytest.raises(ValueError, match="lpt_replan.*kv_cache_in_rollout"):
+        actor(td)
+    with pytest.raises(KeyError, match=r"no episode key .*traj"):
+        TrajectoryDataset.from_ted(step_wise_data(2), traj_key="traj", observation_keys=[OBS], action_key=ACT)
+    with pytest.raises(KeyError, match=r"no .*agent.*action"):
+        TrajectoryDataset.from_ted(step_wise_data(2), traj_key="episode", observation_keys=[OBS],
+                                   action_key=("agent", "action"))

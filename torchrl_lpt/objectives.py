@@ -248,14 +248,15 @@ class LPTLoss(LossModule):
         produced = set(self.prior.out_keys) | {self._z0_key}
         out = TensorDict({}, batch_size=td.batch_size[:1], device=td.device)
         present = set(td.keys(True))
-        for module in (self.trajectory_generator, self.return_head):
+        for role, module in (("trajectory_generator", self.trajectory_generator), ("return_head", self.return_head)):
             for key in module.in_keys:
                 if key in produced or key in out.keys(True):
                     continue
                 source = key if key in present else alias.get(key)
                 if source is None or source not in present:
-                    raise KeyError(f"LPTLoss: {type(module).__name__} reads {key!r}, which the batch lacks; the batch "
-                                   f"has {sorted(map(str, present))}")
+                    raise KeyError(f"LPTLoss: the {role} reads {key!r}, which the batch lacks (its entries: "
+                                   f"{sorted(map(str, td.keys(True, True)))}); build the module with in_keys that "
+                                   "name the batch's keys")
                 out.set(key, td.get(source))
         return out
 
