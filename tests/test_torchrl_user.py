@@ -320,3 +320,41 @@ def test_bad_input_names_the_problem():
     with pytest.raises(KeyError, match=r"no .*agent.*action"):
         TrajectoryDataset.from_ted(step_wise_data(2), traj_key="episode", observation_keys=[OBS],
                                    action_key=("agent", "action"))
+
+
+def test_step_wise_layouts_become_the_same_trajectory_rows():
+    from torchrl.data import ReplayBuffer, SliceSampler
+    steps = step_wise_data(6, seed=1)
+    ref = TrajectoryDataset.from_ted(steps, traj_key="episode", observation_keys=[OBS], action_key=ACT).data
+    # a TorchRL buffer built for slices, and its storage: read whole, in storage order
+    rb = ReplayBuffer(storage=LazyTensorStorage(len(steps)), sampler=SliceSampler(num_slices=2, traj_key="episode"),
+                      batch_size=8)
+    rb.extend(steps)
+    for source in (rb, rb.storage):
+        got = TrajectoryDataset.from_ted(source, traj_key="episode", observation_keys=[OBS], action_key=ACT).data
+        for key in ("observation", "action", "return", "mask", "length"):
+            assert torch.equal(got[key], ref[key]), key
+    # [B, T] without an episode id (two env rows, each with episodes back to back), done under a nested key
+    T = 10
+    obs, reward = torch.randn(2, T, 3), torch.randn(2, T, 1)
+    done = torch.zeros(2, T, 1, dtype=torch.bool)
+    done[0, [3, 9]] = done[1, [6, 9]] = True
+    td = TensorDict({OBS: obs, ACT: torch.randn(2, T, 1), ("next", "reward"): reward,
+                     ("next", "agent", "done"): done}, [2, T])
+    ds = TrajectoryDataset.from_ted(td, observation_keys=[OBS], action_key=ACT, done_keys=[("next", "agent", "done")])
+    assert ds.lengths.tolist() == [4, 6, 7, 3]
+    expected = [reward[0, :4].sum(), reward[0, 4:].sum(), reward[1, :7].sum(), reward[1, 7:].sum()]
+    torch.testing.assert_close(ds.returns, torch.stack(expected))
+    torch.testing.assert_close(ds.data["observation"][3, :3], obs[1, 7:])
+
+
+def test_exports():
+    import torchrl_lpt
+    import torchrl_lpt.envs as envs
+    from torchrl_lpt.actor import LPTActor as actor_class
+    from torchrl_lpt.envs.connect_four import ConnectFourEnv
+    from torchrl_lpt.envs.pointmaze import make_pointmaze_torchrl_env
+    assert torchrl_lpt.LPTActor is actor_class and "LPTActor" in torchrl_lpt.__all__
+    assert envs.make_pointmaze_torchrl_env is make_pointmaze_torchrl_env and envs.ConnectFourEnv is ConnectFourEnv
+    with pytest.raises(AttributeError, match="no attribute 'make_typo'"):
+        envs.make_typo
