@@ -62,6 +62,9 @@ BASELINES = {
     "cql": ("CQL", "cql", "cql.", None, None),
     "iql": ("IQL", "iql", "iql.", None, None),
 }
+# Baselines that learn from the step-wise rewards (the others see the final return or no return at all,
+# so delayed rewards leave their data unchanged, as they leave LPT's).
+USES_REWARDS = ("dt-rtg", "cql", "iql")
 
 
 # ----------------------------------------------------------------------------- 1. run config
@@ -89,6 +92,10 @@ def parse_args(argv=None):
     p.add_argument("--baseline", action="append", default=[], choices=sorted(BASELINES),
                    help="also train and score a baseline on the same trajectories (repeatable): dt (final-return "
                         "DT), dt-rtg (return-to-go DT), bc, cql, iql")
+    p.add_argument("--rewards", choices=("dense", "delayed", "both"), default="dense",
+                   help="step rewards the reward-based baselines (dt-rtg, cql, iql) learn from: the data's (dense), "
+                        "each trajectory's total moved to its last step (delayed, the DT paper's delayed-reward "
+                        "setting), or both, side by side; LPT, DT-final and BC see the same data either way")
     p.add_argument("--out", default="runs/lpt_d4rl", help="output folder (checkpoints, logs, table, plots)")
     p.add_argument("--resume", action="store_true", help="continue each seed from its checkpoint")
     p.add_argument("--force", action="store_true", help="delete the run already in --out (checkpoints, logs, "
@@ -111,6 +118,9 @@ def parse_args(argv=None):
         value = getattr(args, flag)
         if value is not None and value < low:
             p.error(f"--{flag.replace('_', '-')} must be >= {low}, got {value}")
+    if args.rewards != "dense" and not set(args.baseline) & set(USES_REWARDS):
+        p.error(f"--rewards {args.rewards} changes only what the reward-based baselines learn from "
+                f"({', '.join(USES_REWARDS)}): add one with --baseline, or drop --rewards")
     if args.resume and args.force:
         p.error("--resume continues the run in --out and --force deletes it: pass one of them")
     needs = {"tensorboard": "tensorboard", "wandb": "wandb"}.get(args.logger)
@@ -263,13 +273,13 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         print(f"seed {seed} {label} (w={w}): {res.score_label} {res.score:.1f}, return {res.returns.mean():.1f}"
               + ("" if res.success is None else f", success {res.success.mean():.0%}") + f" [{res.wall_time:.0f}s]")
     baseline_time = {}
-    for name, bcfg in baseline_cfgs.items():
-        label, module, *_ = BASELINES[name]
+    for name, bcfg, label, data in baseline_runs(baseline_cfgs, dataset, args.rewards):
+        module = BASELINES[name][1]
         train_fn = getattr(importlib.import_module(f"torchrl_lpt.baselines.{module}"), f"train_{module}")
         t1 = time.perf_counter()
-        res = train_fn(dataset, bcfg, seed=seed, progress=True)
+        res = train_fn(data, bcfg, seed=seed, progress=True)
         baseline_time[label] = time.perf_counter() - t1
-        atomic_save(res.state_dict(), seed_dir / f"{name}.pt")
+        atomic_save(res.state_dict(), seed_dir / f"{name}{'-delayed' if label.endswith('(delayed)') else ''}.pt")
         policy = res.policy(target) if module == "dt" else res.policy()
         scores[label] = evaluate(policy, make_env, seed=seed, **eval_kw)
         print(f"seed {seed} {label}: {scores[label].score_label} {scores[label].score:.1f} "
@@ -279,6 +289,21 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
     return {"scores": scores, "rollouts": rollouts, "result": result, "train_time": train_time,
             "baseline_time": baseline_time,
             "diagnostics": diagnostics}
+
+
+def baseline_runs(baseline_cfgs: dict, dataset, rewards: str):
+    """``(name, config, table label, data)`` per baseline run: a reward-based baseline (:data:`USES_REWARDS`)
+    learns from the dense rewards, the delayed ones (:meth:`~torchrl_lpt.data.TrajectoryDataset.delayed_rewards`)
+    or, with ``rewards="both"``, each in turn; ``dataset=None`` lists the runs without data."""
+    delayed = None
+    for name, bcfg in baseline_cfgs.items():
+        label = BASELINES[name][0]
+        if name not in USES_REWARDS or rewards in ("dense", "both"):
+            yield name, bcfg, label, dataset
+        if name in USES_REWARDS and rewards in ("delayed", "both"):
+            if delayed is None and dataset is not None:
+                delayed = dataset.delayed_rewards()
+            yield name, bcfg, f"{label} (delayed)", delayed
 
 
 # ------------------------------------------------------------------------- 5. table + plots
@@ -297,6 +322,17 @@ def score_meaning(dataset, meta: dict) -> str:
             "CPU budget gives small scores, so compare the methods within this table, not with the paper's.")
 
 
+def budgets(per_seed: dict, meta: dict) -> str:
+    """Each method's training budget and its measured wall time, for the table."""
+    runs = list(per_seed.values())
+    parts = [f"LPT {meta['train_steps']} x {meta['batch_size']} trajectories "
+             f"({np.mean([r['train_time'] for r in runs]):.0f} s)"]
+    for label, (steps, batch, unit) in meta.get("baseline_budgets", {}).items():
+        times = [r["baseline_time"][label] for r in runs if label in r["baseline_time"]]
+        parts.append(f"{label} {steps} x {batch} {unit} ({np.mean(times):.0f} s)" if times else f"{label} {steps}")
+    return "; ".join(parts)
+
+
 def write_table(out: Path, dataset, dataset_id, cfg, target, per_seed: dict, meta: dict) -> str:
     agg = {m: aggregate_seeds([per_seed[s]["scores"][m] for s in per_seed])
            for m in next(iter(per_seed.values()))["scores"]}
@@ -308,6 +344,7 @@ def write_table(out: Path, dataset, dataset_id, cfg, target, per_seed: dict, met
     lines = [f"## {dataset_id}: {label}, mean ± std over seeds {list(per_seed)}", "", score_meaning(dataset, meta), "",
              f"n_traj={len(dataset)}, steps={int(dataset.lengths.sum())}, target y={target:g}, "
              f"{meta['episodes']} episodes per seed, {meta['train_steps']} gradient steps", "",
+             "Budgets (gradient steps x batch; mean training wall time per seed): " + budgets(per_seed, meta), "",
              "| method | score | 95 % CI of the mean (bootstrap over seeds) | return | success |",
              "| --- | --- | --- | --- | --- |"]
     for m, a in agg.items():
@@ -381,6 +418,8 @@ def main(argv=None) -> dict:
         dataset, heldout = dataset.split(args.heldout_fraction, seed=0)
     env_spec = dataset.metadata.get("eval_env_spec") or dataset.metadata.get("env_spec")
     cfg, baseline_cfgs = make_config(args, dataset_id, env_spec)
+    if args.rewards != "dense":
+        dataset.delayed_rewards()  # no step rewards in the data: a clear error now, not after training LPT
     target = resolve_target(args.target_return, cfg, {"return_max": float(dataset.returns.max())},
                             dataset.ref_scores)
     check_plan_target(target, dataset.return_loc, cfg.return_scale or dataset.return_scale)
@@ -390,7 +429,11 @@ def main(argv=None) -> dict:
           f"ref scores {dataset.ref_scores or 'none (raw returns)'}")
     per_seed = {}
     meta = {"episodes": args.eval_episodes, "train_steps": args.steps or cfg.train_steps, "profile": args.profile,
-            "guidance_weight_ei": cfg.guidance_weight_ei, "dataset_steps": int(dataset.lengths.sum())}
+            "guidance_weight_ei": cfg.guidance_weight_ei, "dataset_steps": int(dataset.lengths.sum()),
+            "batch_size": cfg.batch_size,
+            "baseline_budgets": {label: (bcfg.train_steps, bcfg.batch_size,
+                                         "windows" if BASELINES[name][1] == "dt" else "transitions")
+                                 for name, bcfg, label, _ in baseline_runs(baseline_cfgs, None, args.rewards)}}
     for seed in args.seeds:
         per_seed[seed] = run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_env, out, heldout)
         meta["wall_time_s"] = time.perf_counter() - t_start

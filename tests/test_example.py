@@ -245,3 +245,35 @@ def test_default_run_finishes(tmp_path):
     """The no-argument run (maze2d-umaze, small profile) end to end; minutes on a CPU."""
     result = example.main(["--root", str(tmp_path / "minari"), "--out", str(tmp_path / "run")])
     assert "| LPT |" in result["table"]
+
+
+@pytest.mark.parametrize("rewards, expected", [
+    ("dense", [("bc", "BC", "dense"), ("cql", "CQL", "dense"), ("dt-rtg", "DT-RTG", "dense")]),
+    ("delayed", [("bc", "BC", "dense"), ("cql", "CQL (delayed)", "delayed"),
+                 ("dt-rtg", "DT-RTG (delayed)", "delayed")]),
+    ("both", [("bc", "BC", "dense"), ("cql", "CQL", "dense"), ("cql", "CQL (delayed)", "delayed"),
+              ("dt-rtg", "DT-RTG", "dense"), ("dt-rtg", "DT-RTG (delayed)", "delayed")]),
+])
+def test_rewards_flag_gives_reward_based_baselines_the_delayed_data(rewards, expected):
+    from _two_mode import two_mode_dataset
+    ds = two_mode_dataset(n_traj=6, horizon=4)
+    cfgs = {"bc": "bc-cfg", "cql": "cql-cfg", "dt-rtg": "dt-cfg"}
+    runs = list(example.baseline_runs(cfgs, ds, rewards))
+    assert [(n, label, data.reward_mode) for n, _, label, data in runs] == expected
+    for name, cfg, label, data in runs:
+        assert cfg == cfgs[name]
+        assert torch.equal(data.returns, ds.returns)  # the final return (LPT's, DT-final's view) never changes
+        if data.reward_mode == "delayed":  # the whole return sits on the last step
+            last = data.data["reward"][torch.arange(len(ds)), ds.lengths - 1]
+            assert torch.equal(last, ds.returns) and torch.equal(data.data["reward"].sum(1), ds.returns)
+    # the listing without data (the table's budgets) has the same labels
+    assert [r[2] for r in example.baseline_runs(cfgs, None, rewards)] == [e[1] for e in expected]
+
+
+def test_rewards_flag_without_a_reward_based_baseline_is_refused(tmp_path, capsys):
+    args = no_baselines(tiny_args(tmp_path / "minari", tmp_path / "run", "--rewards", "delayed")) + ["--baseline", "dt"]
+    with pytest.raises(SystemExit) as stop:
+        example.main(args)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "--rewards delayed changes only what the reward-based baselines" in err
+    assert not (tmp_path / "minari").exists()
