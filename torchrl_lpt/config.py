@@ -32,7 +32,7 @@ import typing
 from dataclasses import dataclass, field, fields, replace
 
 __all__ = ["LPTConfig", "PRESETS", "get_preset", "preset_for", "fit_horizon", "env_spec_fields", "apply_overrides",
-           "parse_value"]
+           "parse_value", "parse_overrides"]
 
 from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS  # noqa: E402  (one definition)
 
@@ -317,9 +317,9 @@ def _replace_checked(cfg: LPTConfig, overrides: dict) -> LPTConfig:
     return replace(cfg, **overrides)
 
 
-def parse_value(text: str, annotation):
-    """Parse a command-line string into the type of a dataclass field (``"none"`` -> None)."""
-    hint = annotation if not isinstance(annotation, str) else eval(annotation, vars(typing), {})  # noqa: S307
+def parse_value(text: str, hint):
+    """Parse a command-line string into a field's type (``typing.get_type_hints`` of its dataclass;
+    ``"none"`` -> None for an optional field)."""
     args = typing.get_args(hint)
     optional = type(None) in args
     base = next((a for a in args if a is not type(None)), hint) if args else hint
@@ -340,25 +340,37 @@ def parse_value(text: str, annotation):
     return text
 
 
+def parse_overrides(cls, overrides) -> dict:
+    """``["key=value", ...]`` (TorchRL sota-script style) -> ``{field: value}`` for the dataclass ``cls``,
+    each value parsed into its field's type. The one parser of the package: LPT's config and the baselines'.
+
+    Raises:
+        KeyError: an unknown field (the message lists the known ones). ValueError: an item without ``=``
+            or a value that does not parse.
+    """
+    name = cls.__name__
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    parsed = {}
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"{name} override {item!r} is not of the form key=value")
+        key, text = (part.strip() for part in item.split("=", 1))
+        if key not in known:
+            raise KeyError(f"unknown {name} field {key!r} in override {item!r}; known fields: {sorted(known)}")
+        try:
+            parsed[key] = parse_value(text, hints[key])
+        except ValueError as err:
+            raise ValueError(f"override {item!r}: {err}") from None
+    return parsed
+
+
 def apply_overrides(cfg: LPTConfig, overrides) -> LPTConfig:
-    """Apply ``["key=value", ...]`` (TorchRL sota-script style) to a config; returns a new config.
+    """Apply ``["key=value", ...]`` (or a dict of fields) to a config; returns a new config.
 
     Raises:
         KeyError: an unknown key. ValueError: a value that does not parse or is out of range.
     """
     if isinstance(overrides, dict):
         return _replace_checked(cfg, overrides)
-    hints = {f.name: f.type for f in fields(LPTConfig)}
-    parsed = {}
-    for item in overrides:
-        if "=" not in item:
-            raise ValueError(f"override {item!r} is not of the form key=value")
-        key, text = item.split("=", 1)
-        key = key.strip()
-        if key not in hints:
-            raise KeyError(f"unknown LPTConfig field {key!r} in override {item!r}; known fields: {sorted(hints)}")
-        try:
-            parsed[key] = parse_value(text.strip(), hints[key])
-        except ValueError as err:
-            raise ValueError(f"override {item!r}: {err}") from None
-    return _replace_checked(cfg, parsed)
+    return _replace_checked(cfg, parse_overrides(LPTConfig, overrides))

@@ -17,18 +17,11 @@ def config_from(cls, base: dict | None = None, overrides=()):
         ValueError: an override without ``=``, a value of the wrong type, or one the
             config's own check refuses.
     """
-    from torchrl_lpt.config import parse_value
+    from torchrl_lpt.config import parse_overrides
 
     name = cls.__name__
-    kw = dict(base or {})
-    hints = {f.name: f.type for f in fields(cls)}
-    for item in overrides:
-        if "=" not in item:
-            raise ValueError(f"a {name} override must be key=value, got {item!r}")
-        key, text = item.split("=", 1)
-        if key not in hints:
-            raise KeyError(f"unknown {name} field {key!r}; known fields: {sorted(hints)}")
-        kw[key] = parse_value(text, hints[key])
+    hints = {f.name for f in fields(cls)}
+    kw = dict(base or {}) | parse_overrides(cls, overrides)
     unknown = sorted(set(kw) - set(hints))
     if unknown:
         raise KeyError(f"unknown {name} field(s) {unknown}; known fields: {sorted(hints)}")
