@@ -15,6 +15,11 @@ A checkpoint (``torch.save`` of a dict, written to ``PATH.tmp``, flushed to disk
 ``model`` (the loss state dict), ``optimizer``, ``scheduler``, ``step``, ``chains``
 (the buffer's ``z0_chain`` ``[n_traj, *latent_shape]`` and ``z0_chain_valid`` ``[n_traj]``),
 ``spec`` (observation / action spec of the data), ``config`` and the RNG state.
+
+Data-parallel (``torchrun --nproc_per_node N``): :func:`train` shards the trajectories over
+the ranks and all-reduces the gradients (:mod:`torchrl_lpt.distributed`); the checkpoint
+is the same file, its chains gathered from every rank, plus ``extra["world_size"]`` and
+``extra["rng_ranks"]``. See docs/scaling.md.
 """
 from __future__ import annotations
 
@@ -35,6 +40,7 @@ from torch import nn
 from .actor import LPTActor
 from .chains import write_back_chains
 from .config import LPTConfig
+from .distributed import setup as setup_distributed
 from .modules import make_prior, make_return_head, make_trajectory_generator
 from .objectives import LPTLoss
 
@@ -377,6 +383,8 @@ def train(
     log_every: int = 50,
     progress: bool = True,
     device: str | torch.device | None = None,
+    data_parallel: bool | None = None,
+    bf16: bool = False,
 ) -> TrainResult:
     """Train LPT on ``dataset`` with ``cfg`` (Algorithm 1).
 
@@ -399,10 +407,20 @@ def train(
         progress: tqdm bar.
         device: where the model trains (e.g. ``"cuda"``); the replay buffer and its chains stay on
             the CPU, batches are moved over, and ``eval_fn`` and the returned model run on the CPU
-            (the envs do). Default: the CPU.
+            (the envs do). Default: the CPU. Data-parallel on CUDA: ``"cuda"`` is ``cuda:LOCAL_RANK``.
+        data_parallel: train as one rank of a data-parallel run (:mod:`torchrl_lpt.distributed`):
+            each rank samples ``cfg.batch_size / world_size`` trajectories of its own shard, the
+            gradients are all-reduced, rank 0 alone logs, evaluates and writes the checkpoint
+            (with every rank's chains). Default ``None``: when launched with several ranks
+            (``torchrun``, which this joins: gloo on the CPU, nccl on CUDA) or inside an
+            initialised process group of several; ``False`` trains alone in any case.
+        bf16: run the loss (Langevin posterior and MLE pass) under ``torch.autocast`` in bfloat16
+            on ``device``; the parameters, optimizer and chains stay float32.
 
     Ctrl-C: the step in progress finishes, the checkpoint is saved at it and
-    ``KeyboardInterrupt`` is raised; ``resume=True`` then continues as if never stopped.
+    ``KeyboardInterrupt`` is raised; ``resume=True`` then continues as if never stopped
+    (data-parallel: every rank stops after the same step; a resume with another number of
+    ranks keeps the model, optimizer and chains, and re-seeds the ranks' random streams).
 
     Returns:
         a :class:`TrainResult`.
@@ -418,15 +436,36 @@ def train(
         raise ValueError(f"steps must be >= 0, got {total}")
     dataset.check_trainable()
     spec = dataset_spec(dataset)
+    ddp = setup_distributed(device) if data_parallel is not False else None
+    if data_parallel and ddp is None:
+        raise ValueError("data_parallel=True but this process is alone: launch it with torchrun --nproc_per_node N "
+                         "or initialise a torch.distributed process group of several ranks")
+    main = ddp is None or ddp.is_main
+    batch_size, sampler = cfg.batch_size, cfg.sampler
+    if ddp is not None:  # everything checked before any work, on every rank
+        batch_size = ddp.local_batch_size(cfg.batch_size)
+        sampler = ddp.sampler(dataset, cfg.sampler)
+        device = ddp.device(device)
+        logger = logger if main else None
+        progress = progress and main
     torch.manual_seed(seed)
     loss = build_loss(spec, cfg).to(device or "cpu")
-    rb = dataset.replay_buffer(cfg.batch_size, sampler=cfg.sampler, latent_shape=cfg.latent_shape)
+    if ddp is not None:
+        ddp.broadcast_module(loss)
+        ddp.seed(seed)
+    rb = dataset.replay_buffer(batch_size, sampler=sampler, latent_shape=cfg.latent_shape)
     optimizer = make_optimizer(loss, cfg)
     scheduler = make_scheduler(optimizer, cfg, total)
     start, history = 0, []
     ckpt_path = Path(checkpoint) if checkpoint is not None else None
-    if resume and ckpt_path is not None and ckpt_path.is_file():
-        state = read_checkpoint(ckpt_path, resume=True)
+    state = None
+    if resume and ckpt_path is not None:
+        def read():
+            return read_checkpoint(ckpt_path, resume=True) if ckpt_path.is_file() else None
+
+        # rank 0 reads the file (other nodes need not see it) and hands it, or its error, to all
+        state = read() if ddp is None else ddp.broadcast_from_main(read)
+    if state is not None:
         check_spec(state["spec"], spec, where=f"checkpoint {ckpt_path}")
         saved_cfg = state.get("config", {})
         arch = [f"{k}: checkpoint {saved_cfg.get(k)!r}, config {getattr(cfg, k)!r}" for k in MODEL_FIELDS
@@ -437,22 +476,42 @@ def train(
         loss.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
-        _set_chain_columns(rb, state["chains"])
+        _set_chain_columns(rb, state["chains"])  # every rank: all rows (it samples its own)
         start = int(state["step"])  # the LR schedule now spans `steps` (it may differ from the first run's)
         history = list(state.get("extra", {}).get("history", []))
-        torch.set_rng_state(state["rng"])
+        rng_ranks = state.get("extra", {}).get("rng_ranks")
+        if ddp is None or (rng_ranks is not None and len(rng_ranks) == ddp.world_size):
+            torch.set_rng_state(state["rng"] if ddp is None else rng_ranks[ddp.rank])
+        else:  # another number of ranks than the run saved: fresh streams, continued from the step
+            torch.manual_seed(seed + start)
+            ddp.seed(seed + start)
         if progress:
             print(f"resumed from {ckpt_path} at step {start}")
 
+    def chains():
+        """The chain columns with every rank's rows (on rank 0; ``None`` on the others). Collective."""
+        return _chain_columns(rb) if ddp is None else ddp.gather_chains(_chain_columns(rb))
+
     def save(step):
-        if ckpt_path is not None:
-            save_checkpoint(ckpt_path, loss=loss, optimizer=optimizer, scheduler=scheduler, step=step,
-                            chains=_chain_columns(rb), spec=spec, cfg=cfg, extra={"history": history})
+        if ckpt_path is None:
+            return
+        extra = {"history": history}
+        if ddp is not None:  # collective: every rank takes part, rank 0 writes
+            columns, extra["rng_ranks"], extra["world_size"] = chains(), ddp.gather_rng(), ddp.world_size
+            if not main:
+                return
+        else:
+            columns = chains()
+        save_checkpoint(ckpt_path, loss=loss, optimizer=optimizer, scheduler=scheduler, step=step,
+                        chains=columns, spec=spec, cfg=cfg, extra=extra)
 
     def evaluate(step):
+        columns = chains()  # collective under data parallelism: all ranks are at this step
+        if not main:
+            return {}
         loss.eval().cpu()
         try:
-            metrics = dict(eval_fn(step, loss, _chain_columns(rb)) or {})
+            metrics = dict(eval_fn(step, loss, columns) or {})
         finally:
             loss.train().to(device or "cpu")  # in place: the optimizer keeps its parameters
         history.append({"step": step, **metrics})
@@ -463,24 +522,35 @@ def train(
     loss.train()
     bar = tqdm(range(start, total), initial=start, total=total, desc=f"LPT {cfg.name}", disable=not progress,
                smoothing=0.05)
-    running, n_running, last_eval, done = {}, 0, None, start
+    running, n_running, last_eval, done, interrupted = {}, 0, None, start, False
+    amp_device = torch.device(device or "cpu").type
     with _StopOnInterrupt() as stop:
         for step in bar:
             sample = rb.sample()
-            out = loss(sample if device is None else sample.to(device))
+            with torch.autocast(amp_device, dtype=torch.bfloat16, enabled=bf16):
+                out = loss(sample if device is None else sample.to(device))
             objective = out["loss_action"] + out["loss_return"]
+            if ddp is not None:  # the ranks agree on the global batch, an interrupt, a non-finite loss
+                # a Ctrl-C counts from the step whose all-reduce saw it, on every rank at once
+                objective, interrupted, ddp_metrics = ddp.objective(loss, out, sample, stop.requested)
+                if ddp_metrics is None:
+                    raise FloatingPointError(f"step {step}: non-finite loss on a rank; lower lr or "
+                                             "langevin_step_size")
             if not torch.isfinite(objective):
                 raise FloatingPointError(f"step {step}: non-finite loss (loss_action={out['loss_action'].item()}, "
                                          f"loss_return={out['loss_return'].item()}); lower lr or langevin_step_size")
             optimizer.zero_grad(set_to_none=True)
             objective.backward()
+            if ddp is not None:
+                ddp.all_reduce_gradients(loss.parameters())
             grad_norm = nn.utils.clip_grad_norm_(loss.parameters(), cfg.grad_clip) if cfg.grad_clip else None
             optimizer.step()
             scheduler.step()
-            write_back_chains(rb, sample, out["z0"].cpu())
+            write_back_chains(rb, sample, out["z0"].float().cpu())
 
-            metrics = {k: out[k].item() for k in ("loss_action", "loss_return", "energy_before", "energy_after",
-                                                  "return_error")}
+            metrics = ddp_metrics if ddp is not None else {
+                k: out[k].item() for k in ("loss_action", "loss_return", "energy_before", "energy_after",
+                                           "return_error")}
             metrics["lr"] = scheduler.get_last_lr()[0]
             if grad_norm is not None:
                 metrics["grad_norm"] = float(grad_norm)
@@ -498,20 +568,25 @@ def train(
             if eval_fn is not None and eval_every and done % eval_every == 0 and done != total:
                 metrics = evaluate(done)
                 last_eval = done
-                bar.write(f"step {done}: " + ", ".join(f"{k}={v:.3g}" for k, v in metrics.items()
-                                                       if isinstance(v, (int, float))))
+                if main:
+                    bar.write(f"step {done}: " + ", ".join(f"{k}={v:.3g}" for k, v in metrics.items()
+                                                           if isinstance(v, (int, float))))
             if checkpoint_every and done % checkpoint_every == 0 and done != total:
                 save(done)
-            if stop.requested:
+            if (stop.requested if ddp is None else interrupted):
                 break
     bar.close()
-    if stop.requested:  # a whole step was taken: the checkpoint resumes exactly where the run stopped
+    if (stop.requested if ddp is None else interrupted):  # a whole step was taken: the checkpoint resumes there
         save(done)
         raise KeyboardInterrupt(f"training interrupted after step {done} of {total}"
                                 + (f"; checkpoint saved to {ckpt_path}" if ckpt_path else " (no checkpoint path)"))
     if eval_fn is not None and last_eval != total:
         evaluate(total)
     save(total)
+    if ddp is not None:  # the returned buffer of rank 0 holds every rank's chains (TrainResult.chains)
+        columns = chains()
+        if main:
+            _set_chain_columns(rb, columns)
     loss.eval().cpu()
     return TrainResult(loss=loss, replay_buffer=rb, cfg=cfg, spec=spec, step=total, history=history,
                        checkpoint=ckpt_path, wall_time=time.perf_counter() - t0)
