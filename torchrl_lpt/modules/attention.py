@@ -29,6 +29,12 @@ every block, so it is one additive ``[2w, 4w]`` bias, built once.
 ``state_queries=True`` evaluates only the state tokens' queries (the last
 layer of the generator needs nothing else: actions are read at state tokens),
 halving that layer's attention, projection, cross-attention and MLP.
+
+On CUDA the generator uses :func:`flex_window_attention` instead: PyTorch's
+``flex_attention`` (compiled) with the same rule as a ``BlockMask``, which skips
+the blocks of the ``L x L`` score matrix outside the window. On the CPU its
+forward runs (eagerly, for the equality test) but torch 2.13 has no CPU backward
+for it, so the blocked kernel above stays the CPU path.
 """
 from __future__ import annotations
 
@@ -39,6 +45,8 @@ import torch
 import torch.nn.functional as F
 
 __all__ = [
+    "flex_attention_available",
+    "flex_window_attention",
     "sliding_window_attention",
     "sliding_window_mask",
     "token_steps",
@@ -202,3 +210,68 @@ def sliding_window_attention(
     out = window_attention_padded(pad_to_blocks(qkv, window), nh, window)  # (B, Lp, h)
     out = out[:, 2 * window: 2 * window + L]
     return out.reshape(B, L, nh, hd).transpose(1, 2)
+
+
+# ---------------------------------------------------------------------------- flex_attention (CUDA)
+_FLEX_BUCKET = 128  # compiled kernels are specialised on the length: pad it to a multiple (fewer recompiles)
+
+
+def flex_attention_available() -> bool:
+    """``torch.nn.attention.flex_attention`` can be imported (torch >= 2.5)."""
+    try:
+        from torch.nn.attention import flex_attention  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@functools.lru_cache(maxsize=128)
+def _window_block_mask(q_len: int, kv_len: int, window: int, query_step: int, device: str):
+    """The sliding-window causal rule as a ``BlockMask``; query ``i`` is token ``query_step * i``."""
+    from torch.nn.attention.flex_attention import create_block_mask
+
+    def allowed(b, h, q_idx, kv_idx):
+        token = q_idx * query_step
+        return (kv_idx <= token) & (kv_idx // 2 > token // 2 - window)
+
+    return create_block_mask(allowed, None, None, q_len, kv_len, device=device)
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_flex():
+    from torch.nn.attention.flex_attention import flex_attention
+
+    return torch.compile(flex_attention)
+
+
+def flex_window_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, window: int,
+                          state_queries: bool = False, compiled: bool | None = None) -> torch.Tensor:
+    """Sliding-window causal attention through ``flex_attention`` and a block mask.
+
+    Args:
+        q, k, v: ``[B, nh, L, hd]`` over interleaved state/action tokens.
+        window: ``w`` in steps (>= 1).
+        state_queries: evaluate only the queries at state (even) tokens.
+        compiled: run the ``torch.compile``-d kernel (default: on CUDA; the eager one elsewhere,
+            which is a reference, not a fast path, and has no CPU backward in torch 2.13).
+
+    Returns:
+        ``[B, nh, L, hd]`` (``[B, nh, ceil(L / 2), hd]`` with ``state_queries``), equal to
+        :func:`sliding_window_attention` (rows ``0::2`` of it with ``state_queries``).
+    """
+    from torch.nn.attention.flex_attention import flex_attention
+
+    if window < 1:
+        raise ValueError(f"window must be >= 1 step, got {window}")
+    compiled = q.is_cuda if compiled is None else compiled
+    L = q.shape[2]
+    if state_queries:
+        q = q[:, :, 0::2]
+    n_q = q.shape[2]
+    if compiled:  # padding at the end is never attended by a real query (causal), and its rows are dropped
+        Lp = -(-L // _FLEX_BUCKET) * _FLEX_BUCKET
+        k, v = (F.pad(t, (0, 0, 0, Lp - L)) for t in (k, v))
+        q = F.pad(q, (0, 0, 0, (Lp // 2 if state_queries else Lp) - n_q))
+    mask = _window_block_mask(q.shape[2], k.shape[2], window, 2 if state_queries else 1, str(q.device))
+    out = (_compiled_flex() if compiled else flex_attention)(q, k, v, block_mask=mask)
+    return out[:, :, :n_q]

@@ -28,15 +28,18 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from .attention import pad_to_blocks, sliding_window_mask, window_attention_padded
+from .attention import (flex_attention_available, flex_window_attention, pad_to_blocks, sliding_window_mask,
+                        window_attention_padded)
 
 __all__ = ["TrajectoryGenerator", "make_trajectory_generator"]
 
+ATTENTION_BACKENDS = ("auto", "blocked", "flex")
+
 
 class _SelfAttention(nn.Module):
-    def __init__(self, hidden: int, n_heads: int, window: int, dropout: float):
+    def __init__(self, hidden: int, n_heads: int, window: int, dropout: float, backend: str = "auto"):
         super().__init__()
-        self.n_heads, self.window = n_heads, window
+        self.n_heads, self.window, self.backend = n_heads, window, backend
         self.qkv = nn.Linear(hidden, 3 * hidden)
         self.proj = nn.Linear(hidden, hidden)
         self.drop = nn.Dropout(dropout)
@@ -50,6 +53,10 @@ class _SelfAttention(nn.Module):
     ) -> torch.Tensor:
         """``(B, L, h) -> (B, L, h)``, or ``(B, ceil(L / 2), h)`` at the state tokens with ``state_only``."""
         B, L, h = x.shape
+        if token_valid is None and self._flex(x):
+            q, k, v = map(self._split, self.qkv(x).chunk(3, dim=-1))
+            y = flex_window_attention(q, k, v, self.window, state_queries=state_only)  # (B, nh, Lq, hd)
+            return self.drop(self.proj(y.transpose(1, 2).reshape(B, y.shape[2], h)))
         if token_valid is None and L > 2 * self.window:
             # Blocked kernel on the padded layout; the projections run on the few padding rows
             # too, which is cheaper than copying q, k, v into blocks.
@@ -68,6 +75,10 @@ class _SelfAttention(nn.Module):
             q, mask = q[:, :, 0::2], mask[..., 0::2, :]
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, nh, Lq, hd)
         return self.drop(self.proj(y.transpose(1, 2).reshape(B, y.shape[2], h)))
+
+    def _flex(self, x: torch.Tensor) -> bool:
+        """flex_attention for this input: ``"flex"`` always, ``"auto"`` on CUDA, ``"blocked"`` never."""
+        return self.backend == "flex" or (self.backend == "auto" and x.is_cuda and flex_attention_available())
 
 
 class _CrossAttention(nn.Module):
@@ -98,10 +109,10 @@ class _CrossAttention(nn.Module):
 
 
 class _Block(nn.Module):
-    def __init__(self, hidden: int, n_heads: int, window: int, dropout: float):
+    def __init__(self, hidden: int, n_heads: int, window: int, dropout: float, backend: str = "auto"):
         super().__init__()
         self.ln1, self.ln2, self.ln3 = nn.LayerNorm(hidden), nn.LayerNorm(hidden), nn.LayerNorm(hidden)
-        self.attn = _SelfAttention(hidden, n_heads, window, dropout)
+        self.attn = _SelfAttention(hidden, n_heads, window, dropout, backend)
         self.cross = _CrossAttention(hidden, n_heads, dropout)
         self.mlp = nn.Sequential(
             nn.Linear(hidden, 4 * hidden), nn.ReLU(), nn.Linear(4 * hidden, hidden), nn.Dropout(dropout)
@@ -157,6 +168,10 @@ class TrajectoryGenerator(nn.Module):
             independently per step. The past actions are what lets a strong
             autoregressive decoder predict the next action without the plan; hiding some
             makes ``z`` carry more. 0 (default) is the paper's model.
+        attention: the windowed self-attention's kernel. ``"auto"`` (default): ``flex_attention``
+            (compiled, block-sparse) on CUDA, the blocked kernel of :mod:`.attention` on the CPU;
+            ``"blocked"`` / ``"flex"``: that one everywhere (flex has no CPU backward in torch 2.13).
+            Acting with the KV cache and left-padded windows use their own dense path either way.
     """
 
     def __init__(
@@ -180,8 +195,13 @@ class TrajectoryGenerator(nn.Module):
         action_std: float = 1.0,
         latent_init: str = "gpt",
         action_token_dropout: float = 0.0,
+        attention: str = "auto",
     ):
         super().__init__()
+        if attention not in ATTENTION_BACKENDS:
+            raise ValueError(f"attention must be one of {ATTENTION_BACKENDS}, got {attention!r}")
+        if attention == "flex" and not flex_attention_available():
+            raise ValueError("attention='flex' needs torch.nn.attention.flex_attention (torch >= 2.5)")
         if not action_std > 0:
             raise ValueError(f"action_std must be > 0, got {action_std}")
         if latent_init not in ("gpt", "default"):
@@ -222,7 +242,7 @@ class TrajectoryGenerator(nn.Module):
         self.ln_in = nn.LayerNorm(hidden)
         self.drop = nn.Dropout(dropout)
         self.blocks = nn.ModuleList(
-            _Block(hidden, n_heads, w, dropout) for w in windows
+            _Block(hidden, n_heads, w, dropout, attention) for w in windows
         )
         self.ln_out = nn.LayerNorm(hidden)
         self.head = nn.Linear(hidden, action_dim)
