@@ -6,6 +6,7 @@
 * readers: Minari (local root or download), TED tensordicts / replay buffers,
   D4RL-style HDF5 (:mod:`~torchrl_lpt.data.sources`).
 * :func:`write_minari_dataset` -- atomic Minari writer for generators.
+* :mod:`~torchrl_lpt.data.memmap` -- datasets on disk, larger than memory (memory-mapped rows).
 * :mod:`~torchrl_lpt.data.flatten` -- the Dict-observation key order.
 * :func:`normalized_score` and reference scores (:mod:`~torchrl_lpt.data.references`).
 * ``python -m torchrl_lpt.data generate NAME`` / ``info ID`` (:mod:`~torchrl_lpt.data.__main__`).

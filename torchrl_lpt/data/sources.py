@@ -9,7 +9,7 @@ return-to-go, CQL / IQL transitions); LPT reads only their sum.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import Iterator, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -68,7 +68,18 @@ def _refuse_incomplete(incomplete: Sequence, source: str, hint: str = "") -> Non
 
 
 def episodes_from_minari(dataset) -> tuple[list[Episode], int | None]:
-    """Read every episode of a ``MinariDataset``.
+    """Read every episode of a ``MinariDataset`` (:func:`iter_minari_episodes`, into a list).
+
+    Returns:
+        ``(episodes, n_actions)``, ``n_actions`` None for continuous actions.
+    """
+    act_space = dataset.action_space
+    n_actions = int(act_space.n) if isinstance(act_space, spaces.Discrete) else None
+    return list(iter_minari_episodes(dataset)), n_actions
+
+
+def iter_minari_episodes(dataset) -> Iterator[Episode]:
+    """The episodes of a ``MinariDataset``, one at a time (read from its files as they are asked for).
 
     Dict observations are flattened (:mod:`torchrl_lpt.data.flatten`); the last
     observation of each episode (after the last action) becomes
@@ -76,13 +87,12 @@ def episodes_from_minari(dataset) -> tuple[list[Episode], int | None]:
     actions become one-hot and ``infos["action_mask"]`` ``[T+1, n]`` becomes
     ``action_mask`` ``[T, n]`` (the post-terminal entry dropped).
 
-    Returns:
-        ``(episodes, n_actions)``, ``n_actions`` None for continuous actions.
+    Raises ``ValueError`` (after the last episode) if some episodes have no done flag at their end.
     """
     obs_space, act_space = dataset.observation_space, dataset.action_space
     n_actions = int(act_space.n) if isinstance(act_space, spaces.Discrete) else None
     source = f"Minari dataset {dataset.spec.dataset_id!r}"
-    episodes, incomplete = [], []
+    incomplete = []
     for ep in dataset.iterate_episodes():
         if not (ep.terminations[-1] or ep.truncations[-1]):
             incomplete.append(int(ep.id))
@@ -94,10 +104,9 @@ def episodes_from_minari(dataset) -> tuple[list[Episode], int | None]:
             action = _one_hot(ep.actions, n_actions, source)
             mask = ep.infos.get("action_mask") if ep.infos else None
             mask = None if mask is None else np.asarray(mask, dtype=bool)[: len(action)]
-        episodes.append(Episode(obs, action, np.asarray(ep.rewards, dtype=np.float64), mask,
-                                terminated=bool(ep.terminations[-1]), final_observation=final))
+        yield Episode(obs, action, np.asarray(ep.rewards, dtype=np.float64), mask,
+                      terminated=bool(ep.terminations[-1]), final_observation=final)
     _refuse_incomplete(incomplete, source)
-    return episodes, n_actions
 
 
 def segments_at_done(done: np.ndarray) -> list[tuple[int, int]]:

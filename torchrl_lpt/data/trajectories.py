@@ -45,7 +45,9 @@ class TrajectoryDataset:
     ``(y - return_loc) / return_scale``).
 
     Build it with :meth:`from_minari`, :meth:`from_ted`, :meth:`from_hdf5` or
-    :meth:`from_episodes`; train from :meth:`replay_buffer`.
+    :meth:`from_episodes`; train from :meth:`replay_buffer`. ``data`` may be memory-mapped
+    files (:meth:`to_memmap` / :meth:`from_memmap`, :mod:`~torchrl_lpt.data.memmap`): the
+    replay buffer then reads only the rows it samples.
 
     Examples:
         >>> ds = TrajectoryDataset.from_minari("torchrl_lpt/maze2d-umaze-v0")  # doctest: +SKIP
@@ -54,16 +56,20 @@ class TrajectoryDataset:
     """
 
     def __init__(self, data: TensorDict, *, n_actions: int | None = None, return_loc: float = 0.0,
-                 return_scale: float = 1.0, metadata: dict | None = None):
+                 return_scale: float = 1.0, metadata: dict | None = None, obs_loc: torch.Tensor | None = None,
+                 obs_scale: torch.Tensor | None = None):
         self.data = data
         self.n_actions = n_actions
         self.return_loc = float(return_loc)
         self.return_scale = float(return_scale)
         self.metadata = dict(metadata or {})
-        obs = data["observation"][data["mask"]].double()
-        std = obs.std(0, unbiased=False)
-        self.obs_loc = obs.mean(0).float()
-        self.obs_scale = torch.where(std < _MIN_STD, torch.ones_like(std), std).float()
+        if obs_loc is not None and obs_scale is not None:  # known (a dataset on disk): no pass over the data
+            self.obs_loc, self.obs_scale = obs_loc.float().clone(), obs_scale.float().clone()
+        else:
+            obs = data["observation"][data["mask"]].double()
+            std = obs.std(0, unbiased=False)
+            self.obs_loc = obs.mean(0).float()
+            self.obs_scale = torch.where(std < _MIN_STD, torch.ones_like(std), std).float()
 
     # ----------------------------------------------------------------- properties
     def __len__(self) -> int:
@@ -328,6 +334,30 @@ class TrajectoryDataset:
             rb.append_transform(CropToLongest())
         return rb
 
+    # ------------------------------------------------------------------ on disk
+    def to_memmap(self, path, *, chunk: int = 256) -> "TrajectoryDataset":
+        """Write this dataset to ``path`` as memory-mapped files; returns it read back from there.
+
+        See :func:`torchrl_lpt.data.memmap.save_memmap`.
+        """
+        from .memmap import load_memmap, save_memmap
+
+        return load_memmap(save_memmap(self, path, chunk=chunk))
+
+    @classmethod
+    def from_memmap(cls, path) -> "TrajectoryDataset":
+        """A dataset whose trajectories stay on disk at ``path`` (:func:`torchrl_lpt.data.memmap.load_memmap`)."""
+        from .memmap import load_memmap
+
+        return load_memmap(path)
+
+    @property
+    def on_disk(self) -> bool:
+        """The trajectories are memory-mapped files (read row by row as batches are sampled)."""
+        from tensordict.memmap import MemoryMappedTensor
+
+        return all(isinstance(v, MemoryMappedTensor) for v in self.data.values(True, True))
+
     # --------------------------------------------------------------------- splits
     def split(self, heldout_fraction: float, seed: int = 0) -> tuple["TrajectoryDataset", "TrajectoryDataset"]:
         """``(train, heldout)``: a random ``heldout_fraction`` of the trajectories set aside.
@@ -376,9 +406,11 @@ def _check_episode(ep: Episode, first: Episode, where: str) -> None:
                          f"expected the observation's {ep.observation.shape[1:]}")
 
 
-def _pad(episodes: Sequence[Episode]) -> TensorDict:
-    """Right-pad episodes into the ``[n_traj, H_max]`` tensordict of the contract."""
-    n, horizon = len(episodes), max(len(ep.reward) for ep in episodes)
+def _pad(episodes: Sequence[Episode], horizon: int | None = None) -> TensorDict:
+    """Right-pad episodes into the ``[n_traj, H_max]`` tensordict of the contract (``H_max``: ``horizon``
+    or the longest of them)."""
+    n = len(episodes)
+    horizon = max(len(ep.reward) for ep in episodes) if horizon is None else horizon
     lengths = np.array([len(ep.reward) for ep in episodes], dtype=np.int64)
     valid = np.arange(horizon)[None, :] < lengths[:, None]  # [n, H]
 
