@@ -5,6 +5,7 @@
     python examples/lpt_d4rl.py --dataset mujoco/hopper/medium-v0 --profile paper train_steps=50000
     python examples/lpt_d4rl.py --out runs/x --resume             # continue from runs/x/seed*/checkpoint.pt
     python examples/lpt_d4rl.py --out runs/x --force              # delete the run in runs/x and start afresh
+    torchrun --standalone --nproc_per_node 2 examples/lpt_d4rl.py # data-parallel (docs/scaling.md)
 
 Configuration: flags for the run (below), then ``key=value`` overrides of the
 preset's :class:`~torchrl_lpt.config.LPTConfig` fields (``hidden=64 lr=3e-4``),
@@ -17,6 +18,10 @@ maze on first use, or read a local Minari dataset), (3) pick the preset and the
 planning target, (4) per seed: train with periodic evaluation and checkpoints,
 then evaluate LPT (w=1), LPT-EI (w=guidance_weight_ei) and optionally DT, (5)
 write the score table (Markdown + JSON) and the figures.
+
+Under ``torchrun`` every rank trains its shard of the trajectories (``train`` is
+data-parallel, :mod:`torchrl_lpt.distributed`); rank 0 alone prepares the run folder and the
+data (the others wait, then read it), evaluates, writes the table and the figures.
 
 Every argument is checked before any work (dataset, preset, overrides, target); a
 run folder that holds a run is continued (``--resume``) or replaced (``--force``),
@@ -45,6 +50,7 @@ from torchrl_lpt.config import apply_overrides, fit_horizon, get_preset, preset_
 from torchrl_lpt.data import TrajectoryDataset, minari_io
 from torchrl_lpt.data.generators import GENERATORS, get_generator
 from torchrl_lpt.diagnostics import diagnose_dataset
+from torchrl_lpt.distributed import setup as setup_distributed
 from torchrl_lpt.eval import aggregate_seeds, evaluate
 from torchrl_lpt.langevin import check_plan_target
 from torchrl_lpt.train import atomic_save, best_chain, make_actor, resolve_target, train
@@ -95,7 +101,9 @@ def parse_args(argv=None):
                    "table, plots) and start afresh")
     p.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb", "none"])
     p.add_argument("--device", default=None, help="train LPT on this device, e.g. cuda (evaluation stays on the CPU)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (1 avoids spin-waits on shared CPUs)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per process (1 avoids spin-waits on "
+                   "shared CPUs)")
+    p.add_argument("--bf16", action="store_true", help="train LPT under bfloat16 autocast (docs/scaling.md)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("overrides", nargs="*", help="key=value (LPTConfig) or dt.key=value (DTConfig)")
     args = p.parse_args(argv)
@@ -224,7 +232,9 @@ def make_logger(kind: str, out: Path, name: str):
 
 
 # --------------------------------------------------------------------------- 4. one seed
-def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_env, out: Path, heldout=None) -> dict:
+def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_env, out: Path, heldout=None,
+             main_rank: bool = True) -> dict | None:
+    """Train one seed (data-parallel under torchrun), then evaluate it on rank 0; other ranks return None."""
     seed_dir = out / f"seed{seed}"
     ckpt = seed_dir / "checkpoint.pt"
     max_steps = cfg.max_episode_steps or 1000
@@ -244,8 +254,11 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
     result = train(dataset, cfg, steps=args.steps, seed=seed, checkpoint=ckpt, resume=args.resume,
                    checkpoint_every=max(1, (args.steps or cfg.train_steps) // 10),
                    eval_fn=periodic_eval if args.eval_every else None, eval_every=args.eval_every,
-                   logger=make_logger(args.logger, out, f"seed{seed}"), progress=True, device=args.device)
+                   logger=make_logger(args.logger, out, f"seed{seed}") if main_rank else None, progress=True,
+                   device=args.device, bf16=args.bf16)
     train_time = time.perf_counter() - t0
+    if not main_rank:
+        return None
     init = best_chain(result.chains(), dataset.returns)
     # does the plan carry information? (posterior collapse check, torchrl_lpt.diagnostics)
     diagnostics = {}
@@ -367,14 +380,25 @@ def figures(out: Path, dataset, maze_name, run: dict, n: int = 10) -> None:
                       train_returns=batch["return"].numpy())
 
 
-def main(argv=None) -> dict:
+def main(argv=None) -> dict | None:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
     out = Path(args.out)
     check_inputs(args)  # before any work: a bad argument must not cost a dataset or a training run
-    prepare_run_folder(out, args)
-    out.mkdir(parents=True, exist_ok=True)
+    ddp = setup_distributed(args.device)  # None unless launched by torchrun with several ranks
+    main_rank = ddp is None or ddp.is_main
+
+    def prepare():
+        prepare_run_folder(out, args)
+        out.mkdir(parents=True, exist_ok=True)
+        load_dataset(args)  # generates the data on first use
+
     t_start = time.perf_counter()  # the one wall clock: printed at the end and stored as wall_time_s
+    if ddp is not None:  # rank 0 alone touches the folder and the data; its error stops every rank
+        ddp.broadcast_from_main(prepare)
+    else:
+        prepare_run_folder(out, args)
+        out.mkdir(parents=True, exist_ok=True)
     dataset, dataset_id = load_dataset(args)
     heldout = None
     if args.heldout_fraction > 0:
@@ -385,16 +409,23 @@ def main(argv=None) -> dict:
                             dataset.ref_scores)
     check_plan_target(target, dataset.return_loc, cfg.return_scale or dataset.return_scale)
     make_env, maze_name = env_factory(dataset, dataset_id, args.root)
-    print(f"{dataset!r}\npreset {cfg.name} ({args.profile}): K={cfg.context_length} layers={cfg.n_layers} "
-          f"hidden={cfg.hidden} latent={cfg.latent_shape} batch={cfg.batch_size}; target y={target:g}; "
-          f"ref scores {dataset.ref_scores or 'none (raw returns)'}")
+    if main_rank:
+        print(f"{dataset!r}\npreset {cfg.name} ({args.profile}): K={cfg.context_length} layers={cfg.n_layers} "
+              f"hidden={cfg.hidden} latent={cfg.latent_shape} batch={cfg.batch_size}"
+              + (f" ({ddp.world_size} ranks of {cfg.batch_size // ddp.world_size})" if ddp else "")
+              + f"; target y={target:g}; ref scores {dataset.ref_scores or 'none (raw returns)'}")
     per_seed = {}
     meta = {"episodes": args.eval_episodes, "train_steps": args.steps or cfg.train_steps, "profile": args.profile,
             "guidance_weight_ei": cfg.guidance_weight_ei, "dataset_steps": int(dataset.lengths.sum())}
     for seed in args.seeds:
-        per_seed[seed] = run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_env, out, heldout)
+        per_seed[seed] = run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_env, out, heldout,
+                                  main_rank)
+        if not main_rank:
+            continue
         meta["wall_time_s"] = time.perf_counter() - t_start
         table = write_table(out, dataset, dataset_id, cfg, target, per_seed, meta)  # after every seed
+    if not main_rank:
+        return None
     if not args.no_plots:
         print("figures: learning curves, maze trajectories, and a t-SNE of up to 200 posterior and the planned "
               "latents (the posterior needs Langevin runs: a minute or two on a CPU; --no-plots skips this) ...",
@@ -429,6 +460,9 @@ def cli(argv=None) -> int:
     except (KeyError, ValueError, FileNotFoundError, FileExistsError) as err:
         print(f"error: {err.args[0] if err.args else err}", file=sys.stderr)
         return 2
+    finally:
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
     return 0
 
 

@@ -245,3 +245,35 @@ def test_default_run_finishes(tmp_path):
     """The no-argument run (maze2d-umaze, small profile) end to end; minutes on a CPU."""
     result = example.main(["--root", str(tmp_path / "minari"), "--out", str(tmp_path / "run")])
     assert "| LPT |" in result["table"]
+
+
+def _torchrun(argv, *, timeout):
+    import os
+    import subprocess
+    import sys
+
+    repo = str(ROOT)  # this checkout's package, not an installed one
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           "examples/lpt_d4rl.py", *argv], cwd=repo, capture_output=True, text=True, timeout=timeout,
+                          env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=repo))
+
+
+def test_two_ranks_train_one_model_and_rank_0_alone_writes_the_run(smoke, tmp_path):
+    root, _, _ = smoke
+    run = tmp_path / "run"
+    proc = _torchrun(no_baselines(tiny_args(root, run, "--no-plots")), timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert proc.stdout.count("| LPT |") == 1 and "(2 ranks of 2)" in proc.stdout  # one table, from rank 0
+    state = torch.load(run / "seed0" / "checkpoint.pt", weights_only=False)
+    assert state["step"] == 4 and state["extra"]["world_size"] == 2
+    owners = {int(i) % 2 for i in state["chains"]["z0_chain_valid"].nonzero().flatten()}
+    assert owners == {0, 1}  # chains of both ranks' shards
+    assert json.loads((run / "results.json").read_text())["per_seed"]["0"]["LPT"]["returns"]
+
+
+@pytest.mark.slow
+def test_default_run_finishes_with_two_ranks(tmp_path):
+    """``torchrun --nproc_per_node 2 examples/lpt_d4rl.py``: the default job, data-parallel; minutes on a CPU."""
+    proc = _torchrun(["--root", str(tmp_path / "minari"), "--out", str(tmp_path / "run"), "--no-plots"], timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "| LPT |" in (tmp_path / "run" / "results.md").read_text()
