@@ -3,8 +3,10 @@
 Trains the tiny model of ``CFG`` for ``STEPS`` steps through :func:`torchrl_lpt.train.train`
 and saves, per rank, every batch the loss saw with the ``z0`` it sampled, the gradient of
 step 1 (rank 0, read at the step-1 evaluation), the final parameters and the rank's own
-chain columns.
+chain columns. Then a run of ``LONG`` steps gets Ctrl-C (SIGINT) on rank 0 alone during its
+step-3 evaluation; the same 2 ranks resume it to the end, next to a run straight to the end.
 """
+import signal
 import sys
 from pathlib import Path
 
@@ -23,7 +25,7 @@ from torchrl_lpt.train import train  # noqa: E402
 # no dropout and no clipping: the step-1 gradient is then a function of the batch and z0 alone
 CFG = get_preset("maze2d-umaze", hidden=16, n_heads=2, latent_dim=8, batch_size=4, langevin_steps=2, prior="mlp",
                  dropout=0.0, grad_clip=None)
-STEPS, SEED = 3, 3
+STEPS, SEED, LONG = 3, 3, 6
 LENGTHS = (5, 6, 7, 8, 9, 4, 3, 6, 7, 5)
 
 
@@ -48,10 +50,28 @@ def main(out: Path) -> None:
     LPTLoss.forward = recording_forward
     result = train(dataset(), CFG, steps=STEPS, seed=SEED, checkpoint=out / "checkpoint.pt", eval_fn=eval_fn,
                    eval_every=1, progress=False)
+    LPTLoss.forward = forward
     rank = dist.get_rank()
+
+    def ctrl_c_at_step_3(step, loss, chains):  # rank 0 only: evaluation runs there
+        if step == 3:
+            signal.raise_signal(signal.SIGINT)
+        return {}
+
+    kw = dict(steps=LONG, seed=SEED, checkpoint=out / "interrupted.pt", eval_fn=ctrl_c_at_step_3, eval_every=1,
+              progress=False)
+    try:
+        train(dataset(), CFG, **kw)
+        stopped = None
+    except KeyboardInterrupt as err:
+        stopped = str(err)
+    resumed = train(dataset(), CFG, **{**kw, "resume": True, "eval_fn": lambda *a: {}})
+    straight = train(dataset(), CFG, steps=LONG, seed=SEED, progress=False)
     torch.save({"records": records, "grads": grads, "rank": rank, "world_size": dist.get_world_size(),
                 "state": {k: v.clone() for k, v in result.loss.state_dict().items()},
-                "chains": result.chains()}, out / f"rank{rank}.pt")
+                "chains": result.chains(), "stopped": stopped,
+                "resumed": (resumed.loss.state_dict(), resumed.chains()),
+                "straight": (straight.loss.state_dict(), straight.chains())}, out / f"rank{rank}.pt")
     dist.destroy_process_group()
 
 

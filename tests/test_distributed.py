@@ -131,6 +131,19 @@ def test_resume_with_one_process_continues_with_the_same_chains(two_ranks, tmp_p
     assert now["z0_chain_valid"].sum() >= saved["chains"]["z0_chain_valid"].sum()
 
 
+def test_ctrl_c_on_one_rank_stops_both_and_the_resume_continues_exactly(two_ranks):
+    ckpt, ranks = two_ranks
+    # the signal came during rank 0's step-3 evaluation: step 4's all-reduce carries it to rank 1
+    for r in ranks:
+        assert r["stopped"] == f"training interrupted after step 4 of {worker.LONG}; checkpoint saved to " \
+                               f"{ckpt.parent / 'interrupted.pt'}"
+    (a, chains_a), (b, chains_b) = ranks[0]["resumed"], ranks[0]["straight"]  # rank 0 holds every chain
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    torch.testing.assert_close(chains_a["z0_chain"], chains_b["z0_chain"], rtol=0, atol=0)
+    assert torch.equal(chains_a["z0_chain_valid"], chains_b["z0_chain_valid"])
+
+
 # ------------------------------------------------------------------ shards, without a process group
 def test_shards_partition_the_trajectories_and_samplers_stay_in_theirs():
     ds = worker.dataset()
