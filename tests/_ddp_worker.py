@@ -34,6 +34,11 @@ def dataset():
 
 
 def main(out: Path) -> None:
+    try:  # a foreign checkpoint (the test wrote it): rank 0 reads it, every rank must raise its error
+        train(dataset(), CFG, steps=1, checkpoint=out / "foreign.pt", resume=True, progress=False)
+        foreign = None
+    except ValueError as err:
+        foreign = str(err)
     records, grads = [], {}
     forward = LPTLoss.forward
 
@@ -69,7 +74,7 @@ def main(out: Path) -> None:
     straight = train(dataset(), CFG, steps=LONG, seed=SEED, progress=False)
     torch.save({"records": records, "grads": grads, "rank": rank, "world_size": dist.get_world_size(),
                 "state": {k: v.clone() for k, v in result.loss.state_dict().items()},
-                "chains": result.chains(), "stopped": stopped,
+                "chains": result.chains(), "stopped": stopped, "foreign": foreign,
                 "resumed": (resumed.loss.state_dict(), resumed.chains()),
                 "straight": (straight.loss.state_dict(), straight.chains())}, out / f"rank{rank}.pt")
     dist.destroy_process_group()

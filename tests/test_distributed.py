@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def two_ranks(tmp_path_factory):
     out = tmp_path_factory.mktemp("ddp")
+    torch.save({"weights": torch.zeros(2)}, out / "foreign.pt")
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join(
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
@@ -144,6 +145,13 @@ def test_ctrl_c_on_one_rank_stops_both_and_the_resume_continues_exactly(two_rank
     assert torch.equal(chains_a["z0_chain_valid"], chains_b["z0_chain_valid"])
 
 
+def test_a_foreign_checkpoint_read_on_rank_0_is_an_error_on_every_rank(two_ranks):
+    _, ranks = two_ranks
+    messages = [r["foreign"] for r in ranks]
+    assert messages[0] == messages[1]
+    assert messages[0] is not None and "is not a torchrl_lpt training checkpoint: it lacks ['model'" in messages[0]
+
+
 # ------------------------------------------------------------------ shards, without a process group
 def test_shards_partition_the_trajectories_and_samplers_stay_in_theirs():
     ds = worker.dataset()
@@ -168,3 +176,13 @@ def test_bad_data_parallel_settings_are_refused_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="data_parallel=True but this process is alone"):
         train(worker.dataset(), worker.CFG, steps=1, checkpoint=ckpt, data_parallel=True, progress=False)
     assert not ckpt.exists()
+
+
+def test_world_size_without_a_rendezvous_is_a_clear_error(monkeypatch):
+    from torchrl_lpt.distributed import setup
+
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "0")
+    monkeypatch.delenv("MASTER_ADDR", raising=False)
+    with pytest.raises(RuntimeError, match="WORLD_SIZE=2 but MASTER_ADDR is not set: launch with torchrun"):
+        setup()
