@@ -50,7 +50,7 @@ from torchrl_lpt.config import apply_overrides, fit_horizon, get_preset, preset_
 from torchrl_lpt.data import TrajectoryDataset, minari_io
 from torchrl_lpt.data.generators import GENERATORS, get_generator
 from torchrl_lpt.diagnostics import diagnose_dataset
-from torchrl_lpt.distributed import setup as setup_distributed
+from torchrl_lpt.distributed import launched_by_torchrun, setup as setup_distributed
 from torchrl_lpt.eval import aggregate_seeds, evaluate
 from torchrl_lpt.langevin import check_plan_target
 from torchrl_lpt.train import atomic_save, best_chain, make_actor, resolve_target, train
@@ -442,10 +442,14 @@ def main(argv=None) -> dict | None:
 
 
 def resume_command(argv) -> str:
-    """The command line that continues an interrupted run: the same arguments, with --resume."""
+    """The command line that continues an interrupted run: the same arguments, with --resume (under torchrun:
+    torchrun with this node's process count; a multi-node run adds its own rendezvous options)."""
     script = os.path.relpath(__file__)
     args = ["--resume"] + [a for a in argv if a not in ("--resume", "--force")]
-    return shlex.join(["python", script if not script.startswith("..") else __file__, *args])
+    launcher = ["python"]
+    if launched_by_torchrun():
+        launcher = ["torchrun", "--nproc_per_node", os.environ.get("LOCAL_WORLD_SIZE", os.environ["WORLD_SIZE"])]
+    return shlex.join([*launcher, script if not script.startswith("..") else __file__, *args])
 
 
 def cli(argv=None) -> int:
@@ -454,8 +458,9 @@ def cli(argv=None) -> int:
     try:
         main(argv)
     except KeyboardInterrupt as err:
-        print(f"\ninterrupted{f' ({err})' if str(err) else ''}. Continue with:\n  {resume_command(argv)}",
-              file=sys.stderr)
+        if int(os.environ.get("RANK", "0")) == 0:  # under torchrun every rank stops; one says how to go on
+            print(f"\ninterrupted{f' ({err})' if str(err) else ''}. Continue with:\n  {resume_command(argv)}",
+                  file=sys.stderr)
         return 130
     except (KeyError, ValueError, FileNotFoundError, FileExistsError) as err:
         print(f"error: {err.args[0] if err.args else err}", file=sys.stderr)

@@ -277,3 +277,12 @@ def test_default_run_finishes_with_two_ranks(tmp_path):
     proc = _torchrun(["--root", str(tmp_path / "minari"), "--out", str(tmp_path / "run"), "--no-plots"], timeout=1800)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "| LPT |" in (tmp_path / "run" / "results.md").read_text()
+
+
+def test_resume_command_under_torchrun_relaunches_torchrun(monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "4")
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    assert example.resume_command(["--out", "runs/x", "--force"]) == \
+        "torchrun --nproc_per_node 2 examples/lpt_d4rl.py --resume --out runs/x"
+    monkeypatch.delenv("WORLD_SIZE")
+    assert example.resume_command(["--out", "runs/x"]).startswith("python examples/lpt_d4rl.py --resume")
