@@ -546,7 +546,7 @@ def train(
             grad_norm = nn.utils.clip_grad_norm_(loss.parameters(), cfg.grad_clip) if cfg.grad_clip else None
             optimizer.step()
             scheduler.step()
-            write_back_chains(rb, sample, out["z0"].float().cpu())
+            write_back_chains(rb, sample, out["z0"].cpu())
 
             metrics = ddp_metrics if ddp is not None else {
                 k: out[k].item() for k in ("loss_action", "loss_return", "energy_before", "energy_after",
