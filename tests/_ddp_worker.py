@@ -34,13 +34,23 @@ def dataset():
 
 
 def main(out: Path) -> None:
+    first_batches = []
+    forward = LPTLoss.forward
+
+    def first_batch(self, td):
+        first_batches.append(td.select("index", "z0_chain", "z0_chain_valid").clone())
+        return forward(self, td)
+
+    # a checkpoint one process wrote (the test did, at step 2): 2 ranks continue from its chains
+    LPTLoss.forward = first_batch
+    from_one = train(dataset(), CFG, steps=3, seed=SEED, checkpoint=out / "one.pt", resume=True, progress=False)
+    LPTLoss.forward = forward
     try:  # a foreign checkpoint (the test wrote it): rank 0 reads it, every rank must raise its error
         train(dataset(), CFG, steps=1, checkpoint=out / "foreign.pt", resume=True, progress=False)
         foreign = None
     except ValueError as err:
         foreign = str(err)
     records, grads = [], {}
-    forward = LPTLoss.forward
 
     def recording_forward(self, td):
         result = forward(self, td)
@@ -75,6 +85,7 @@ def main(out: Path) -> None:
     torch.save({"records": records, "grads": grads, "rank": rank, "world_size": dist.get_world_size(),
                 "state": {k: v.clone() for k, v in result.loss.state_dict().items()},
                 "chains": result.chains(), "stopped": stopped, "foreign": foreign,
+                "from_one": (from_one.step, first_batches),
                 "resumed": (resumed.loss.state_dict(), resumed.chains()),
                 "straight": (straight.loss.state_dict(), straight.chains())}, out / f"rank{rank}.pt")
     dist.destroy_process_group()

@@ -27,6 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def two_ranks(tmp_path_factory):
     out = tmp_path_factory.mktemp("ddp")
     torch.save({"weights": torch.zeros(2)}, out / "foreign.pt")
+    train(worker.dataset(), worker.CFG, steps=2, seed=worker.SEED, checkpoint=out / "one.pt", progress=False)
+    (out / "one_at_step_2.pt").write_bytes((out / "one.pt").read_bytes())  # the ranks resume one.pt, then save it
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join(
         [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
@@ -143,6 +145,21 @@ def test_ctrl_c_on_one_rank_stops_both_and_the_resume_continues_exactly(two_rank
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
     torch.testing.assert_close(chains_a["z0_chain"], chains_b["z0_chain"], rtol=0, atol=0)
     assert torch.equal(chains_a["z0_chain_valid"], chains_b["z0_chain_valid"])
+
+
+def test_a_one_process_checkpoint_resumes_on_two_ranks_with_its_chains(two_ranks):
+    ckpt, ranks = two_ranks
+    saved = torch.load(ckpt.parent / "one_at_step_2.pt", weights_only=False)
+    assert saved["step"] == 2 and saved["extra"].get("world_size") is None  # written by one process
+    assert torch.load(ckpt.parent / "one.pt", weights_only=False)["extra"]["world_size"] == 2
+    for r in ranks:
+        step, batches = r["from_one"]
+        assert step == 3 and len(batches) == 1  # one step more, from step 2
+        first = batches[0]
+        assert (first["index"] % 2 == r["rank"]).all()
+        torch.testing.assert_close(first["z0_chain"], saved["chains"]["z0_chain"][first["index"]], rtol=0, atol=0)
+        assert torch.equal(first["z0_chain_valid"], saved["chains"]["z0_chain_valid"][first["index"]])
+    assert any(r["from_one"][1][0]["z0_chain_valid"].any() for r in ranks)
 
 
 def test_a_foreign_checkpoint_read_on_rank_0_is_an_error_on_every_rank(two_ranks):
