@@ -495,13 +495,11 @@ def train(
     def save(step):
         if ckpt_path is None:
             return
-        extra = {"history": history}
+        columns, extra = chains(), {"history": history}
         if ddp is not None:  # collective: every rank takes part, rank 0 writes
-            columns, extra["rng_ranks"], extra["world_size"] = chains(), ddp.gather_rng(), ddp.world_size
+            extra.update(rng_ranks=ddp.gather_rng(), world_size=ddp.world_size)
             if not main:
                 return
-        else:
-            columns = chains()
         save_checkpoint(ckpt_path, loss=loss, optimizer=optimizer, scheduler=scheduler, step=step,
                         chains=columns, spec=spec, cfg=cfg, extra=extra)
 
