@@ -79,3 +79,17 @@ def test_bf16_autocast_trains_and_changes_the_numerics_only():
     assert bf16.chains()["z0_chain"].dtype == torch.float32 and bf16.chains()["z0_chain_valid"].any()
     a, b = fp32.history[-1]["train/loss_action"], bf16.history[-1]["train/loss_action"]
     assert a != b and abs(a - b) < 0.05 * abs(a)  # bf16 rounding, not another computation
+
+
+def test_the_config_picks_the_kernel():
+    from test_train import CFG, toy
+
+    from torchrl_lpt.config import apply_overrides
+    from torchrl_lpt.train import build_loss, dataset_spec
+
+    spec = dataset_spec(toy())
+    for name in ("auto", "blocked", "flex"):
+        gen = build_loss(spec, apply_overrides(CFG, [f"attention={name}"])).trajectory_generator.module
+        assert {b.attn.backend for b in gen.blocks} == {name}
+    with pytest.raises(ValueError, match="LPTConfig.attention='sdpa' is invalid: expected 'auto', 'blocked' or"):
+        apply_overrides(CFG, ["attention=sdpa"])

@@ -60,6 +60,8 @@ class LPTConfig:
             generator learned to ignore ``z`` on maze2d-umaze (plan information gain +0.0003
             nats/step against +0.23 with these defaults; docs/example.md).
         action_token_dropout: probability of hiding an input action token in training (0: paper).
+        attention: the generator's windowed self-attention kernel: ``"auto"`` (flex_attention on CUDA,
+            the blocked kernel on the CPU), ``"blocked"`` or ``"flex"`` (docs/scaling.md).
 
     Learning (Algorithm 1):
         lr, weight_decay: AdamW. batch_size: trajectories per batch.
@@ -103,6 +105,7 @@ class LPTConfig:
     action_std: float = 0.5
     latent_init: str = "default"
     action_token_dropout: float = 0.0
+    attention: str = "auto"
     # learning
     lr: float = 1e-4
     weight_decay: float = 1e-4
@@ -148,6 +151,7 @@ class LPTConfig:
             ("action_std", self.action_std > 0, "> 0"),
             ("latent_init", self.latent_init in ("gpt", "default"), "'gpt' or 'default'"),
             ("action_token_dropout", 0 <= self.action_token_dropout < 1, "in [0, 1)"),
+            ("attention", self.attention in ("auto", "blocked", "flex"), "'auto', 'blocked' or 'flex'"),
             ("lr", self.lr > 0, "> 0"),
             ("batch_size", self.batch_size >= 1, ">= 1"),
             ("train_steps", self.train_steps >= 0, ">= 0"),

@@ -107,7 +107,7 @@ def build_loss(spec: dict, cfg: LPTConfig) -> LPTLoss:
         hidden=cfg.hidden, n_layers=cfg.n_layers, n_heads=cfg.n_heads, discrete=spec["discrete"],
         action_low=None if bound is None else -bound, action_high=bound, max_timestep=cfg.max_timestep,
         obs_loc=spec["obs_loc"], obs_scale=spec["obs_scale"], dropout=cfg.dropout, action_std=cfg.action_std,
-        latent_init=cfg.latent_init, action_token_dropout=cfg.action_token_dropout,
+        latent_init=cfg.latent_init, action_token_dropout=cfg.action_token_dropout, attention=cfg.attention,
     )
     scale = cfg.return_scale if cfg.return_scale is not None else spec["return_scale"]
     head = make_return_head(latent, hidden=cfg.return_hidden, sigma=cfg.return_sigma,

@@ -41,7 +41,8 @@ class TrajectoryDataset:
 
     Normalisation statistics, for the model to store: ``obs_loc`` / ``obs_scale``
     float32 ``[obs_dim]`` (mean and std over valid steps; a constant feature gets
-    scale 1), ``return_loc`` / ``return_scale`` floats (the model uses
+    scale 1; computed from ``data`` unless given as ``obs_loc`` / ``obs_scale``, as a dataset on
+    disk does), ``return_loc`` / ``return_scale`` floats (the model uses
     ``(y - return_loc) / return_scale``).
 
     Build it with :meth:`from_minari`, :meth:`from_ted`, :meth:`from_hdf5` or
