@@ -70,7 +70,7 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
 
     from torchrl_lpt.data import TrajectoryDataset
-    from torchrl_lpt.data.generators import connect_four as c4_data
+    from torchrl_lpt.generators import connect_four as c4_data
     from torchrl_lpt.envs.connect_four_solver import ConnectFourSolver
 
     dataset = TrajectoryDataset.from_minari(c4_data.dataset_id(), root=args.root)

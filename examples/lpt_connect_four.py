@@ -37,7 +37,7 @@ import torch
 
 from torchrl_lpt.config import apply_overrides, get_preset
 from torchrl_lpt.data import TrajectoryDataset
-from torchrl_lpt.data.generators import connect_four as c4_data
+from torchrl_lpt.generators import connect_four as c4_data
 from torchrl_lpt.envs.connect_four import ConnectFourEnv
 from torchrl_lpt.envs.connect_four_policies import OptimalPolicy, SpecialisedPolicy, play_games
 from torchrl_lpt.train import atomic_save, best_chain, make_actor, train

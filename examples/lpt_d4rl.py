@@ -48,7 +48,7 @@ import torch
 from torchrl_lpt import plots
 from torchrl_lpt.config import apply_overrides, fit_horizon, get_preset, preset_for
 from torchrl_lpt.data import TrajectoryDataset, minari_io
-from torchrl_lpt.data.generators import GENERATORS, get_generator
+from torchrl_lpt.generators import GENERATORS, get_generator
 from torchrl_lpt.diagnostics import diagnose_dataset
 from torchrl_lpt.distributed import launched_by_torchrun, setup as setup_distributed
 from torchrl_lpt.eval import aggregate_seeds, evaluate

@@ -27,7 +27,7 @@ from lpt_d4rl import SMALL  # noqa: E402  (the example's CPU profile)
 
 from torchrl_lpt.config import apply_overrides, get_preset  # noqa: E402
 from torchrl_lpt.data import TrajectoryDataset  # noqa: E402
-from torchrl_lpt.data.generators import get_generator  # noqa: E402
+from torchrl_lpt.generators import get_generator  # noqa: E402
 from torchrl_lpt.diagnostics import plan_diagnostics  # noqa: E402
 from torchrl_lpt.envs.pointmaze import make_pointmaze_torchrl_env  # noqa: E402
 from torchrl_lpt.eval import evaluate  # noqa: E402

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from torchrl_lpt.data import minari_io
-from torchrl_lpt.data.generators import GENERATORS, connect_four, get_generator
+from torchrl_lpt.generators import GENERATORS, connect_four, get_generator
 from torchrl_lpt.envs.connect_four import encode_observation, legal_columns
 from torchrl_lpt.envs.connect_four_solver import play_moves
 
@@ -25,7 +25,7 @@ def dataset(tmp_path_factory):
 
 
 def test_registered_for_the_cli():
-    assert GENERATORS["connect-four"] == "torchrl_lpt.data.generators.connect_four"
+    assert GENERATORS["connect-four"] == "torchrl_lpt.generators.connect_four"
     module = get_generator("connect-four")
     assert module is connect_four and module.DEFAULT_STEPS["connect-four"] > STEPS
 

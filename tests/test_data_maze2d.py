@@ -10,7 +10,7 @@ from gymnasium import spaces
 
 from torchrl_lpt.data import (D4RL_REF_SCORES, d4rl_reference_scores, flatten_observation, normalized_score,
                               observation_keys)
-from torchrl_lpt.data.generators import GENERATORS, get_generator, maze2d
+from torchrl_lpt.generators import GENERATORS, get_generator, maze2d
 from torchrl_lpt.envs.pointmaze import MAZES, WaypointController, make_pointmaze_env, make_pointmaze_torchrl_env
 
 # Measured: 50/50 random (start, goal) pairs reached in every maze, without action noise and with D4RL's 0.5.
@@ -156,6 +156,6 @@ def test_registry():
 
 
 def test_registered_but_missing_module_is_explained(monkeypatch):
-    monkeypatch.setitem(GENERATORS, "later", "torchrl_lpt.data.generators.not_written_yet")
+    monkeypatch.setitem(GENERATORS, "later", "torchrl_lpt.generators.not_written_yet")
     with pytest.raises(ModuleNotFoundError, match="does not exist"):
         get_generator("later")

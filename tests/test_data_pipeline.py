@@ -14,7 +14,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_lpt.data import Episode, TrajectoryDataset, flatten_observation, write_minari_dataset
 from torchrl_lpt.data.__main__ import main as cli
-from torchrl_lpt.data.generators import maze2d
+from torchrl_lpt.generators import maze2d
 
 MAZE = "maze2d-umaze"
 MAZE_ID = maze2d.dataset_id(MAZE)

@@ -8,7 +8,7 @@ import pickle
 import numpy as np
 import pytest
 
-from torchrl_lpt.data.generators import GENERATORS, get_generator, maze2d
+from torchrl_lpt.generators import GENERATORS, get_generator, maze2d
 from torchrl_lpt.envs.pointmaze import (MAZES, REWARD_RADIUS, STITCH_MAZES, WaypointController, make_pointmaze_env,
                                         make_pointmaze_torchrl_env, maze_task, reward_cells)
 
@@ -225,7 +225,7 @@ def test_generate_writes_metadata_and_references(tmp_path, capsys):
 
 
 def test_reference_max_is_the_controller_from_the_start_region():
-    from torchrl_lpt.data.references import average_return
+    from torchrl_lpt.generators import average_return
 
     env = make_pointmaze_env("maze2d-umaze-stitch", eval=True)
     from_start = average_return(env, WaypointController.for_env(env), episodes=3, seed=0)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_lpt.data.generators import sac
-from torchrl_lpt.data.generators.sac import SACConfig, export, load_snapshot, read_eval_log, train
+from torchrl_lpt.generators import sac
+from torchrl_lpt.generators.sac import SACConfig, export, load_snapshot, read_eval_log, train
 
 
 def quiet(_):

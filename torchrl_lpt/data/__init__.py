@@ -1,4 +1,4 @@
-"""The data pipeline: trajectory-return datasets, their replay buffers, readers and generators.
+"""The data pipeline: trajectory-return datasets, their replay buffers, readers and the Minari writer.
 
 * :class:`TrajectoryDataset` -- whole trajectories + return ``y`` + index, padded
   (keys of docs/contracts.md), with normalisation statistics and
@@ -9,11 +9,14 @@
 * :mod:`~torchrl_lpt.data.memmap` -- datasets on disk, larger than memory (memory-mapped rows).
 * :mod:`~torchrl_lpt.data.flatten` -- the Dict-observation key order.
 * :func:`normalized_score` and reference scores (:mod:`~torchrl_lpt.data.references`).
-* ``python -m torchrl_lpt.data generate NAME`` / ``info ID`` (:mod:`~torchrl_lpt.data.__main__`).
+* :data:`~torchrl_lpt.data.catalog.GENERATORS` -- the names of the datasets :mod:`torchrl_lpt.generators`
+  makes (names only: ``data`` imports neither ``envs`` nor ``generators``).
+* ``python -m torchrl_lpt.data generate NAME`` / ``info ID`` (:mod:`~torchrl_lpt.data.__main__`, the one
+  entry point here that reaches up to the generators).
 """
 from .flatten import flatten_observation, flatten_transform, observation_keys
 from .minari_io import dataset_summary, load_minari_dataset, resolve_root, write_minari_dataset
-from .references import D4RL_REF_SCORES, d4rl_reference_scores, normalized_score, reference_scores
+from .references import D4RL_REF_SCORES, d4rl_reference_scores, normalized_score
 from .sampling import CropToLongest, LengthProportionalSampler
 from .sources import Episode
 from .trajectories import TrajectoryDataset
@@ -31,7 +34,6 @@ __all__ = [
     "flatten_observation",
     "flatten_transform",
     "normalized_score",
-    "reference_scores",
     "d4rl_reference_scores",
     "D4RL_REF_SCORES",
 ]

@@ -3,6 +3,10 @@
     python -m torchrl_lpt.data generate maze2d-medium [--steps N] [--root DIR] [--seed S] [--force]
     python -m torchrl_lpt.data info torchrl_lpt/maze2d-medium-v0 [--root DIR]
     python -m torchrl_lpt.data list [--root DIR]
+
+An entry point, not a library module: ``generate`` is the one place under ``data/`` that reaches up to
+:mod:`torchrl_lpt.generators` (generators write through ``data``, so nothing imported by the library
+does).
 """
 from __future__ import annotations
 
@@ -11,7 +15,7 @@ import json
 import sys
 
 from . import minari_io
-from .generators import GENERATORS, get_generator
+from ..generators import GENERATORS, get_generator
 
 
 class _Parser(argparse.ArgumentParser):

@@ -22,6 +22,8 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from .catalog import GENERATORS
+
 __all__ = [
     "resolve_root",
     "minari_root",
@@ -102,12 +104,6 @@ def list_datasets(root=None) -> list[str]:
         return sorted(minari.list_local_datasets())
 
 
-def _registered_generators() -> list[str]:
-    from .generators import GENERATORS
-
-    return sorted(GENERATORS)
-
-
 def closest(name: str, candidates) -> str | None:
     """The candidate most similar to ``name`` (``difflib``), or None when none is close."""
     hits = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
@@ -118,7 +114,7 @@ def missing_dataset_error(dataset_id: str, root=None) -> FileNotFoundError:
     """The error for a dataset that is not under the root: what exists there, which generators
     could make one, and the closest of those names."""
     path = resolve_root(root)
-    local, generators = list_datasets(path), _registered_generators()
+    local, generators = list_datasets(path), sorted(GENERATORS)
     guess = closest(dataset_id, local + generators)
     return FileNotFoundError(
         f"Minari dataset {dataset_id!r} not found under {path}"

@@ -7,7 +7,7 @@ of a random policy and ``ref_max`` that of an expert, on the evaluation env.
 Two sources of references:
 
 * our generated datasets carry their own, measured on their own evaluation env
-  by :func:`reference_scores` (``ref_min_score`` / ``ref_max_score`` in the
+  by :func:`torchrl_lpt.generators.reference_scores` (``ref_min_score`` / ``ref_max_score`` in the
   Minari metadata, the keys ``minari.get_normalized_score`` reads);
 * :data:`D4RL_REF_SCORES` carries the published values of D4RL
   (``d4rl/infos.py``, ``REF_MIN_SCORE`` / ``REF_MAX_SCORE``), for users with
@@ -17,9 +17,6 @@ Two sources of references:
 from __future__ import annotations
 
 import re
-from typing import Callable
-
-import numpy as np
 
 __all__ = [
     "D4RL_REF_SCORES",
@@ -27,8 +24,6 @@ __all__ = [
     "normalized_score",
     "d4rl_reference_scores",
     "lpt_return_scale",
-    "average_return",
-    "reference_scores",
 ]
 
 # (ref_min, ref_max) from D4RL's infos.py REF_MIN_SCORE / REF_MAX_SCORE. The
@@ -106,43 +101,3 @@ def lpt_return_scale(name: str) -> float | None:
     """
     key = _longest_prefix(name, LPT_RETURN_SCALES)
     return None if key is None else LPT_RETURN_SCALES[key]
-
-
-def average_return(env, policy: Callable, episodes: int, seed: int) -> float:
-    """Mean undiscounted return of ``policy`` over ``episodes`` episodes of a gymnasium ``env``.
-
-    The first reset is seeded with ``seed``; the env's own time limit ends episodes.
-    """
-    obs, _ = env.reset(seed=seed)
-    returns = []
-    for _ in range(episodes):
-        total, done = 0.0, False
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(policy(obs))
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-        obs, _ = env.reset()
-    return float(np.mean(returns))
-
-
-def reference_scores(make_env: Callable, expert: Callable, *, episodes: int = 100, seed: int = 0) -> tuple[float, float]:
-    """D4RL-style ``(ref_min, ref_max)`` measured on an evaluation env.
-
-    Args:
-        make_env: ``() -> gymnasium.Env``, the evaluation env.
-        expert: ``(env) -> policy``, the expert policy for that env.
-
-    Keyword Args:
-        episodes: episodes per policy (D4RL: 100).
-        seed: seeds the envs and the random policy's action sampling.
-
-    Returns:
-        ``(mean return of uniform random actions, mean return of the expert)``.
-    """
-    env = make_env()
-    env.action_space.seed(seed)
-    ref_min = average_return(env, lambda _: env.action_space.sample(), episodes, seed)
-    env = make_env()
-    ref_max = average_return(env, expert(env), episodes, seed)
-    return ref_min, ref_max

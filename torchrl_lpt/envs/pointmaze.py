@@ -10,7 +10,7 @@ top of them:
   task is continuing (it never terminates; the reward counts every step spent
   within 0.45 of the goal) and episodes are truncated at 300 / 600 / 800 steps;
 * data env (``eval=False``): the plain maze; the data generator
-  (:mod:`torchrl_lpt.data.generators.maze2d`) chooses the controller's goals
+  (:mod:`torchrl_lpt.generators.maze2d`) chooses the controller's goals
   itself and never resets the agent.
 
 The stitching probes (:data:`STITCH_MAZES`, ``maze2d-umaze-stitch``,

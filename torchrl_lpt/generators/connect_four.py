@@ -33,15 +33,15 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from ...envs.connect_four import OBS_DIM, ConnectFourGame, ESPEROpponent, encode_observation
-from ...envs.connect_four_policies import OptimalPolicy, SpecialisedPolicy
-from ...envs.connect_four_solver import (
+from ..envs.connect_four import OBS_DIM, ConnectFourGame, ESPEROpponent, encode_observation
+from ..envs.connect_four_policies import OptimalPolicy, SpecialisedPolicy
+from ..envs.connect_four_solver import (
     DEFAULT_EXACT_FROM_PLY,
     DEFAULT_HEURISTIC_DEPTH,
     WIDTH,
     ConnectFourSolver,
 )
-from .. import minari_io
+from ..data import minari_io
 
 __all__ = ["DEFAULT_STEPS", "BEHAVIOURS", "dataset_id", "generate", "rollout", "outcome_stats", "behaviour_labels"]
 

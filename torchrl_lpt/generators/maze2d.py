@@ -49,11 +49,12 @@ from typing import NamedTuple
 import numpy as np
 from tqdm.auto import tqdm
 
-from ...envs.pointmaze import (MAZES, REWARD_RADIUS, STITCH_MAZES, WaypointController, make_pointmaze_env,
+from ..envs.pointmaze import (MAZES, REWARD_RADIUS, STITCH_MAZES, WaypointController, make_pointmaze_env,
                                maze_task, reward_cells)
-from .. import minari_io
-from ..flatten import observation_keys
-from ..references import LPT_RETURN_SCALES, reference_scores
+from ..data import minari_io
+from ..data.flatten import observation_keys
+from ..data.references import LPT_RETURN_SCALES
+from .scoring import reference_scores
 
 __all__ = ["DEFAULT_STEPS", "RolloutStats", "allowed_targets", "dataset_id", "generate", "rollout",
            "stitching_pieces"]

@@ -1,7 +1,7 @@
 """SAC behaviour policies, the D4RL recipe: train, snapshot at every evaluation, stop at *medium*.
 
-    python -m torchrl_lpt.data.generators.sac --env Hopper-v5 --out DIR [--resume] [--steps N]
-    python -m torchrl_lpt.data.generators.sac export DIR [--to FOLDER] [--max-snapshots K]
+    python -m torchrl_lpt.generators.sac --env Hopper-v5 --out DIR [--resume] [--steps N]
+    python -m torchrl_lpt.generators.sac export DIR [--to FOLDER] [--max-snapshots K]
 
 D4RL's locomotion *medium* data come from a SAC policy early-stopped at about a
 third of expert return, and *medium-replay* is that run's replay buffer up to
@@ -47,9 +47,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from ...eval import evaluate, keep_num_threads
-from ...train import atomic_save
-from ..references import D4RL_REF_SCORES
+from ..eval import evaluate, keep_num_threads
+from ..train import atomic_save
+from ..data.references import D4RL_REF_SCORES
 
 __all__ = [
     "SACConfig",
@@ -650,7 +650,7 @@ def export(run, to=None, *, medium: str | None = None, max_snapshots: int | None
 # ------------------------------------------------------------------------------------------ CLI
 def _parse_train(argv):
     d = SACConfig()
-    p = argparse.ArgumentParser(prog="python -m torchrl_lpt.data.generators.sac",
+    p = argparse.ArgumentParser(prog="python -m torchrl_lpt.generators.sac",
                                 description="Train a SAC behaviour policy (D4RL's recipe), snapshot it at every "
                                             "evaluation, stop at medium. `... sac export RUN` ships the snapshots.")
     p.add_argument("--env", default=d.env_id, help="gymnasium env id (default %(default)s)")
@@ -679,10 +679,10 @@ def _parse_train(argv):
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "export":
-        p = argparse.ArgumentParser(prog="python -m torchrl_lpt.data.generators.sac export",
+        p = argparse.ArgumentParser(prog="python -m torchrl_lpt.generators.sac export",
                                     description="copy a run's snapshots up to medium into the package")
         p.add_argument("run")
-        p.add_argument("--to", default=None, help="destination (default torchrl_lpt/data/generators/policies/<env>)")
+        p.add_argument("--to", default=None, help="destination (default torchrl_lpt/generators/policies/<env>)")
         p.add_argument("--medium", default=None, help="snapshot to ship as medium (default: the run's medium.json)")
         p.add_argument("--max-snapshots", type=int, default=25)
         a = p.parse_args(argv[1:])

@@ -40,8 +40,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .. import minari_io
-from ..references import D4RL_REF_SCORES, LPT_RETURN_SCALES
+from ..data import minari_io
+from ..data.references import D4RL_REF_SCORES, LPT_RETURN_SCALES
 from .sac import POLICY_ROOT, load_snapshot
 
 __all__ = ["ENVS", "KINDS", "DEFAULT_STEPS", "D4RL_SIZES", "dataset_id", "load_policy_index", "schedule",
@@ -78,15 +78,15 @@ def load_policy_index(env: str, policy_dir=None) -> tuple[dict, Path]:
 
     Args:
         policy_dir: folder with ``index.json`` and the snapshots (default: the package's
-            ``policies/<env>``, written by ``python -m torchrl_lpt.data.generators.sac export``).
+            ``policies/<env>``, written by ``python -m torchrl_lpt.generators.sac export``).
     """
     folder = Path(policy_dir) if policy_dir is not None else POLICY_ROOT / env
     index_file = folder / "index.json"
     if not index_file.is_file():
         raise FileNotFoundError(
             f"no behaviour policies for {env!r} at {folder} (no index.json). Train and ship them with\n"
-            f"  python -m torchrl_lpt.data.generators.sac --env {ENVS.get(env, env)} --out RUN --resume\n"
-            f"  python -m torchrl_lpt.data.generators.sac export RUN\n"
+            f"  python -m torchrl_lpt.generators.sac --env {ENVS.get(env, env)} --out RUN --resume\n"
+            f"  python -m torchrl_lpt.generators.sac export RUN\n"
             "or pass policy_dir= a folder written by that export.")
     index = json.loads(index_file.read_text())
     missing = [s["file"] for s in index["snapshots"] if not (folder / s["file"]).is_file()]

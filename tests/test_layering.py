@@ -1,0 +1,119 @@
+"""The package's layering (docs/architecture.md): imports between its parts point one way.
+
+A static scan of every ``import`` in ``torchrl_lpt/`` (lazy ones inside functions included), so a new
+edge that closes a cycle fails here before it surprises an import order at run time.
+"""
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1] / "torchrl_lpt"
+PACKAGES = {"data", "envs", "generators", "modules", "baselines"}
+# entry points (nothing imports them) and the alias of the old generators path
+EXEMPT = {"torchrl_lpt.data.__main__", "torchrl_lpt.data.generators"}
+# (importer, imported) unit pairs that must never appear
+FORBIDDEN = [
+    ("data", "envs"), ("data", "generators"), ("envs", "generators"),
+    *[("modules", unit) for unit in ("data", "envs", "generators", "baselines", "objectives", "actor", "train")],
+]
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _unit(module: str) -> str:
+    """``torchrl_lpt.data.sources`` -> ``data``; ``torchrl_lpt.train`` -> ``train``."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "torchrl_lpt"
+
+
+def _imports(path: Path, module: str):
+    package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names if a.name.startswith("torchrl_lpt"))
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            if target.startswith("torchrl_lpt"):
+                # `from . import minari_io` names a module of the package
+                yield from ([f"{target}.{a.name}" for a in node.names] if not node.module else [target])
+
+
+def unit_graph() -> dict[str, set[str]]:
+    graph: dict[str, set[str]] = {}
+    for path in sorted(ROOT.rglob("*.py")):
+        module = _module_name(path)
+        if module in EXEMPT or any(module.startswith(e + ".") for e in EXEMPT):
+            continue
+        src = _unit(module)
+        for target in _imports(path, module):
+            dst = _unit(target)
+            if dst not in (src, "torchrl_lpt"):
+                graph.setdefault(src, set()).add(dst)
+    return graph
+
+
+def _cycle(graph):
+    state: dict[str, int] = {}
+
+    def visit(node, trail):
+        state[node] = 1
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return trail[trail.index(nxt):] + [nxt] if nxt in trail else [node, nxt]
+            if nxt not in state and (found := visit(nxt, trail + [nxt])):
+                return found
+        state[node] = 2
+        return None
+
+    for start in sorted(graph):
+        if start not in state and (found := visit(start, [start])):
+            return found
+    return None
+
+
+def test_the_package_graph_has_no_cycle():
+    graph = unit_graph()
+    assert {"envs", "generators", "train"} <= set(graph), graph  # the scan sees the packages
+    assert _cycle(graph) is None, f"import cycle: {' -> '.join(_cycle(graph))}"
+
+
+@pytest.mark.parametrize("importer,imported", FORBIDDEN)
+def test_no_upward_import(importer, imported):
+    assert imported not in unit_graph().get(importer, set()), f"torchrl_lpt.{importer} imports torchrl_lpt.{imported}"
+
+
+def test_the_generators_sit_above_envs_and_data():
+    graph = unit_graph()
+    assert {"envs", "data"} <= graph["generators"]
+
+
+@pytest.mark.parametrize("package,absent", [
+    ("torchrl_lpt.data", ("torchrl_lpt.envs", "torchrl_lpt.generators")),
+    ("torchrl_lpt.envs.pointmaze", ("torchrl_lpt.generators",)),
+    ("torchrl_lpt.modules", ("torchrl_lpt.data", "torchrl_lpt.envs", "torchrl_lpt.generators")),
+])
+def test_importing_a_layer_loads_nothing_above_it(package, absent):
+    code = (f"import sys, {package}; "
+            f"print(sorted({{m for m in sys.modules if m.startswith({absent!r})}}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=ROOT.parent).stdout.strip()
+    assert out == "[]", f"importing {package} loaded {out}"
+
+
+def test_the_old_generators_path_is_an_alias():
+    from torchrl_lpt import generators
+    from torchrl_lpt.data.generators import GENERATORS, get_generator, maze2d
+
+    assert GENERATORS is generators.GENERATORS and get_generator is generators.get_generator
+    assert maze2d is generators.maze2d
