@@ -35,12 +35,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchrl_lpt.config import apply_overrides, get_preset
+from torchrl_lpt.checkpoint import atomic_save
+from torchrl_lpt.config import apply_overrides
 from torchrl_lpt.data import TrajectoryDataset
-from torchrl_lpt.generators import connect_four as c4_data
 from torchrl_lpt.envs.connect_four import ConnectFourEnv
 from torchrl_lpt.envs.connect_four_policies import OptimalPolicy, SpecialisedPolicy, play_games
-from torchrl_lpt.train import atomic_save, best_chain, make_actor, train
+from torchrl_lpt.factory import best_chain, make_actor
+from torchrl_lpt.generators import connect_four as c4_data
+from torchrl_lpt.presets import get_preset
+from torchrl_lpt.train import train
 
 # CPU-sized overrides of the preset (--profile small). return_sigma=0.1: with the preset's
 # sigma of 1 the return term is too weak at a CPU budget, the return head does not learn

@@ -46,14 +46,17 @@ import numpy as np
 import torch
 
 from torchrl_lpt import plots
-from torchrl_lpt.config import apply_overrides, fit_horizon, get_preset, preset_for
+from torchrl_lpt.checkpoint import atomic_save
+from torchrl_lpt.config import apply_overrides
 from torchrl_lpt.data import TrajectoryDataset, minari_io
-from torchrl_lpt.generators import GENERATORS, get_generator
 from torchrl_lpt.diagnostics import diagnose_dataset
 from torchrl_lpt.distributed import launched_by_torchrun, setup as setup_distributed
 from torchrl_lpt.eval import aggregate_seeds, evaluate
+from torchrl_lpt.factory import best_chain, make_actor, resolve_target
+from torchrl_lpt.generators import GENERATORS, get_generator
 from torchrl_lpt.langevin import check_plan_target
-from torchrl_lpt.train import atomic_save, best_chain, make_actor, resolve_target, train
+from torchrl_lpt.presets import fit_horizon, get_preset, preset_for
+from torchrl_lpt.train import train
 
 # CPU-sized overrides of a preset (--profile small): narrower, 16-d latent tokens, small batches,
 # fewer Langevin steps for chains started from noise. The paper's sizes need a GPU.

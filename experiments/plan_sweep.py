@@ -25,13 +25,15 @@ sys.path.insert(0, str(ROOT / "examples"))
 
 from lpt_d4rl import SMALL  # noqa: E402  (the example's CPU profile)
 
-from torchrl_lpt.config import apply_overrides, get_preset  # noqa: E402
+from torchrl_lpt.config import apply_overrides  # noqa: E402
 from torchrl_lpt.data import TrajectoryDataset  # noqa: E402
-from torchrl_lpt.generators import get_generator  # noqa: E402
 from torchrl_lpt.diagnostics import plan_diagnostics  # noqa: E402
 from torchrl_lpt.envs.pointmaze import make_pointmaze_torchrl_env  # noqa: E402
 from torchrl_lpt.eval import evaluate  # noqa: E402
-from torchrl_lpt.train import best_chain, make_actor, train  # noqa: E402
+from torchrl_lpt.factory import best_chain, make_actor  # noqa: E402
+from torchrl_lpt.generators import get_generator  # noqa: E402
+from torchrl_lpt.presets import get_preset  # noqa: E402
+from torchrl_lpt.train import train  # noqa: E402
 
 BASE = dict(SMALL, return_sigma=0.1)
 # Every variant names both options: the presets' defaults changed to v2's after this sweep.

@@ -15,10 +15,11 @@ import json
 
 import torch
 
+from torchrl_lpt.checkpoint import load_checkpoint
 from torchrl_lpt.data import TrajectoryDataset
 from torchrl_lpt.envs.pointmaze import make_pointmaze_torchrl_env
 from torchrl_lpt.eval import evaluate
-from torchrl_lpt.train import best_chain, load_checkpoint, make_actor, resolve_target
+from torchrl_lpt.factory import best_chain, make_actor, resolve_target
 
 
 def main(argv=None):

@@ -19,7 +19,7 @@ import torch.distributed as dist  # noqa: E402
 
 from test_train import toy  # noqa: E402
 from torchrl_lpt import LPTLoss  # noqa: E402
-from torchrl_lpt.config import get_preset  # noqa: E402
+from torchrl_lpt.presets import get_preset  # noqa: E402
 from torchrl_lpt.train import train  # noqa: E402
 
 # no dropout and no clipping: the step-1 gradient is then a function of the batch and z0 alone

@@ -1,7 +1,8 @@
 """Presets and key=value overrides."""
 import pytest
 
-from torchrl_lpt.config import PRESETS, LPTConfig, apply_overrides, fit_horizon, get_preset, preset_for
+from torchrl_lpt.config import LPTConfig, apply_overrides
+from torchrl_lpt.presets import PRESETS, fit_horizon, get_preset, preset_for
 
 
 def test_presets_follow_the_appendix_tables():

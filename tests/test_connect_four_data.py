@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from torchrl_lpt.data import minari_io
-from torchrl_lpt.generators import GENERATORS, connect_four, get_generator
 from torchrl_lpt.envs.connect_four import encode_observation, legal_columns
 from torchrl_lpt.envs.connect_four_solver import play_moves
+from torchrl_lpt.generators import GENERATORS, connect_four, get_generator
 
 STEPS = 240
 # exact solves from ply 16 on keep a cold cache cheap; the data format is what is tested here

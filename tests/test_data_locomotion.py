@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from torchrl_lpt.data import TrajectoryDataset, minari_io
+from torchrl_lpt.data.references import D4RL_REF_SCORES
 from torchrl_lpt.generators import GENERATORS, get_generator, locomotion
 from torchrl_lpt.generators.sac import SACConfig, export, train
-from torchrl_lpt.data.references import D4RL_REF_SCORES
 
 STEPS = 300
 N_ENVS = 3

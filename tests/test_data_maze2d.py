@@ -10,8 +10,8 @@ from gymnasium import spaces
 
 from torchrl_lpt.data import (D4RL_REF_SCORES, d4rl_reference_scores, flatten_observation, normalized_score,
                               observation_keys)
-from torchrl_lpt.generators import GENERATORS, get_generator, maze2d
 from torchrl_lpt.envs.pointmaze import MAZES, WaypointController, make_pointmaze_env, make_pointmaze_torchrl_env
+from torchrl_lpt.generators import GENERATORS, get_generator, maze2d
 
 # Measured: 50/50 random (start, goal) pairs reached in every maze, without action noise and with D4RL's 0.5.
 MIN_SUCCESS_RATE = 0.9

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from torchrl_lpt import write_back_chains
-from torchrl_lpt.config import get_preset
+from torchrl_lpt.presets import get_preset
 from torchrl_lpt.data import Episode, TrajectoryDataset, write_minari_dataset
 from torchrl_lpt.data.memmap import _plain, load_memmap, minari_to_memmap, write_memmap
 from torchrl_lpt.train import train

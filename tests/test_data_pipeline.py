@@ -429,7 +429,7 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
 
 
 def test_checkpoint_chain_columns_round_trip_through_the_buffer():
-    from torchrl_lpt.train import _chain_columns, _set_chain_columns
+    from torchrl_lpt.chains import chain_columns, set_chain_columns
 
     rng = np.random.default_rng(0)
     episodes = [Episode(rng.normal(size=(t, 3)).astype(np.float32), rng.normal(size=(t, 2)).astype(np.float32),
@@ -437,13 +437,14 @@ def test_checkpoint_chain_columns_round_trip_through_the_buffer():
     ds = TrajectoryDataset.from_episodes(episodes)
     rb = ds.replay_buffer(2, latent_shape=(2, 4))
     chains = {"z0_chain": torch.randn(3, 2, 4), "z0_chain_valid": torch.tensor([True, False, True])}
-    _set_chain_columns(rb, chains)
-    got = _chain_columns(rb)
+    set_chain_columns(rb, chains)
+    got = chain_columns(rb)
     assert torch.equal(got["z0_chain"], chains["z0_chain"]) and torch.equal(got["z0_chain_valid"],
                                                                                chains["z0_chain_valid"])
     batch = rb.sample()  # the sampled rows carry the restored chains
     assert torch.equal(batch["z0_chain"], chains["z0_chain"][batch["index"]])
     got["z0_chain"].zero_()  # a copy: the buffer keeps its chains
-    assert torch.equal(_chain_columns(rb)["z0_chain"], chains["z0_chain"])
+    assert torch.equal(chain_columns(rb)["z0_chain"], chains["z0_chain"])
     with pytest.raises(ValueError, match="checkpoint chains have shape"):
-        _set_chain_columns(rb, {"z0_chain": torch.zeros(3, 4, 2), "z0_chain_valid": torch.zeros(3, dtype=torch.bool)})
+        set_chain_columns(rb, {"z0_chain": torch.zeros(3, 4, 2), "z0_chain_valid": torch.zeros(3, dtype=torch.bool)})
+

@@ -8,9 +8,9 @@ import pickle
 import numpy as np
 import pytest
 
-from torchrl_lpt.generators import GENERATORS, get_generator, maze2d
 from torchrl_lpt.envs.pointmaze import (MAZES, REWARD_RADIUS, STITCH_MAZES, WaypointController, make_pointmaze_env,
                                         make_pointmaze_torchrl_env, maze_task, reward_cells)
+from torchrl_lpt.generators import GENERATORS, get_generator, maze2d
 
 PROBES = sorted(STITCH_MAZES)
 STEPS = 3000  # measured: enough for both probes to be stitchable (2 pieces) at seed 0
@@ -252,7 +252,7 @@ def test_cli_lists_and_generates_a_probe(tmp_path, monkeypatch, capsys):
 def test_example_env_factory_and_preset_pick_the_probe(tmp_path):
     from _examples import load_example
 
-    from torchrl_lpt.config import preset_for
+    from torchrl_lpt.presets import preset_for
     from torchrl_lpt.data import TrajectoryDataset
 
     maze2d.generate("maze2d-umaze-stitch", steps=600, root=tmp_path, ref_episodes=1, progress=False)

@@ -98,7 +98,7 @@ def test_resume_continues_from_the_checkpoint_step(smoke, tmp_path, capsys):
 
 
 def test_resume_refuses_a_checkpoint_of_another_spec(smoke, tmp_path):
-    from torchrl_lpt.config import get_preset
+    from torchrl_lpt.presets import get_preset
     from torchrl_lpt.data import Episode, TrajectoryDataset
     from torchrl_lpt.train import train
 

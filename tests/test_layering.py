@@ -12,8 +12,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1] / "torchrl_lpt"
 PACKAGES = {"data", "envs", "generators", "modules", "baselines"}
-# entry points (nothing imports them) and the alias of the old generators path
-EXEMPT = {"torchrl_lpt.data.__main__", "torchrl_lpt.data.generators"}
+# entry points: nothing imports them, they may reach any layer
+EXEMPT = {"torchrl_lpt.data.__main__"}
 # (importer, imported) unit pairs that must never appear
 FORBIDDEN = [
     ("data", "envs"), ("data", "generators"), ("envs", "generators"),
@@ -32,9 +32,17 @@ def _unit(module: str) -> str:
     return parts[1] if len(parts) > 1 else "torchrl_lpt"
 
 
+def _nodes(tree):
+    """Every node but those of a module-level ``__getattr__``: that is where an old import path
+    re-exports what moved up a layer, loaded on first use (never at import, so no cycle)."""
+    for top in tree.body:
+        if not (isinstance(top, ast.FunctionDef) and top.name == "__getattr__"):
+            yield from ast.walk(top)
+
+
 def _imports(path: Path, module: str):
     package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
-    for node in ast.walk(ast.parse(path.read_text())):
+    for node in _nodes(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             yield from (a.name for a in node.names if a.name.startswith("torchrl_lpt"))
         elif isinstance(node, ast.ImportFrom):
@@ -98,6 +106,13 @@ def test_the_generators_sit_above_envs_and_data():
     assert {"envs", "data"} <= graph["generators"]
 
 
+def test_the_loop_builds_through_the_factory_and_the_checkpoint_module():
+    graph = unit_graph()
+    assert {"factory", "checkpoint", "chains"} <= graph["train"]
+    assert "train" not in graph.get("factory", set()) | graph.get("checkpoint", set())
+    assert "presets" not in graph.get("config", set())  # presets import the schema, not the other way
+
+
 @pytest.mark.parametrize("package,absent", [
     ("torchrl_lpt.data", ("torchrl_lpt.envs", "torchrl_lpt.generators")),
     ("torchrl_lpt.envs.pointmaze", ("torchrl_lpt.generators",)),
@@ -111,7 +126,10 @@ def test_importing_a_layer_loads_nothing_above_it(package, absent):
     assert out == "[]", f"importing {package} loaded {out}"
 
 
-def test_the_old_generators_path_is_an_alias():
+def test_the_old_paths_are_aliases():
+    from torchrl_lpt import config, presets
+
+    assert config.get_preset is presets.get_preset and config.PRESETS is presets.PRESETS
     from torchrl_lpt import generators
     from torchrl_lpt.data.generators import GENERATORS, get_generator, maze2d
 

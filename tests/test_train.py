@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_lpt.config import get_preset
+from torchrl_lpt.presets import get_preset
 from torchrl_lpt.data import Episode, TrajectoryDataset
 from torchrl_lpt.train import load_checkpoint, read_checkpoint, train
 

@@ -6,7 +6,8 @@ The chains live in the replay buffer's storage, as the columns ``z0_chain``
 trajectory, saved with the buffer (``rb.dumps`` / ``rb.state_dict``) and
 reloaded with it. :class:`~torchrl_lpt.objectives.LPTLoss` reads them to
 warm-start each chain; :meth:`LPTLoss.write_back_chains <torchrl_lpt.LPTLoss.write_back_chains>`
-(the loss's keys) or :func:`write_back_chains` (keys given) stores the sampled ``z0``.
+(the loss's keys) or :func:`write_back_chains` (keys given) stores the sampled ``z0``;
+:func:`chain_columns` / :func:`set_chain_columns` export and restore them (checkpoints).
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["write_back_chains"]
+__all__ = ["write_back_chains", "chain_columns", "set_chain_columns"]
 
 
 def write_back_chains(
@@ -65,3 +66,24 @@ def write_back_chains(
         index,
         TensorDict({chain_key: z0, valid_key: torch.ones(index.shape, dtype=torch.bool)}, batch_size=index.shape),
     )
+
+
+def _all_rows(rb) -> torch.Tensor:
+    return torch.arange(len(rb.storage))  # one row per trajectory (TrajectoryDataset.replay_buffer)
+
+
+def chain_columns(rb) -> dict:
+    """A copy of the buffer's chain columns: ``{"z0_chain": [n_traj, *latent_shape], "z0_chain_valid": [n_traj]}``."""
+    rows = rb.storage.get(_all_rows(rb)).select("z0_chain", "z0_chain_valid")
+    return {"z0_chain": rows["z0_chain"].clone(), "z0_chain_valid": rows["z0_chain_valid"].clone()}
+
+
+def set_chain_columns(rb, chains: dict) -> None:
+    """Restore the chain columns of every row (a checkpoint's ``chains``); ``ValueError`` on another shape."""
+    index = _all_rows(rb)
+    expected = rb.storage.get(index[:1])["z0_chain"].shape[1:]
+    if tuple(chains["z0_chain"].shape) != (len(index), *expected):
+        raise ValueError(f"checkpoint chains have shape {tuple(chains['z0_chain'].shape)}, the replay buffer "
+                         f"expects {(len(index), *expected)} (n_traj, *latent_shape)")
+    rb.storage.set(index, TensorDict({"z0_chain": chains["z0_chain"], "z0_chain_valid": chains["z0_chain_valid"]},
+                                     batch_size=[len(index)]))

@@ -262,7 +262,8 @@ def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_tra
 
 def main(argv=None) -> int:
     """``python -m torchrl_lpt.diagnostics CHECKPOINT [--dataset ID] [--heldout ID] [--root DIR] ...``."""
-    from .train import best_chain, load_checkpoint, resolve_target
+    from .checkpoint import load_checkpoint
+    from .factory import best_chain, resolve_target
     from .data import TrajectoryDataset
 
     p = argparse.ArgumentParser(prog="python -m torchrl_lpt.diagnostics",

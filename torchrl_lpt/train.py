@@ -1,20 +1,13 @@
 """Training LPT on a :class:`~torchrl_lpt.data.TrajectoryDataset` (Algorithm 1), with checkpoints.
 
-* :func:`build_loss` -- prior, trajectory generator and return head from a dataset's
-  spec + an :class:`~torchrl_lpt.config.LPTConfig`, wrapped in :class:`~torchrl_lpt.LPTLoss`
-  (the loss owns the three modules, so ``loss.state_dict()`` is the model).
 * :func:`train` -- AdamW, linear warm-up (then linear decay, as the official HF
   Trainer), global gradient-norm clipping (0.25, the official ``max_grad_norm``),
   persistent chains written back into the replay buffer, a periodic evaluation
   callback, atomic checkpoints and ``resume``.
-* :func:`make_actor` / :func:`load_checkpoint` -- an :class:`~torchrl_lpt.actor.LPTActor`
-  from a trained loss module or a checkpoint file.
 
-A checkpoint (``torch.save`` of a dict, written to ``PATH.tmp``, flushed to disk, then
-``os.replace``-d onto ``PATH``, so a process killed mid-write leaves the previous one intact) holds
-``model`` (the loss state dict), ``optimizer``, ``scheduler``, ``step``, ``chains``
-(the buffer's ``z0_chain`` ``[n_traj, *latent_shape]`` and ``z0_chain_valid`` ``[n_traj]``),
-``spec`` (observation / action spec of the data), ``config`` and the RNG state.
+The parts it trains come from :mod:`torchrl_lpt.factory` (``build_loss``, ``make_optimizer``,
+``make_actor``, ...), its checkpoints go through :mod:`torchrl_lpt.checkpoint`; both are re-exported
+here, where they used to live.
 
 Data-parallel (``torchrun --nproc_per_node N``): :func:`train` shards the trajectories over
 the ranks and all-reduces the gradients (:mod:`torchrl_lpt.distributed`); the checkpoint
@@ -34,287 +27,36 @@ from pathlib import Path
 from typing import Callable
 
 import torch
-from tensordict import TensorDict
 from torch import nn
 
-from .actor import LPTActor
-from .chains import write_back_chains
+from .chains import chain_columns, set_chain_columns, write_back_chains
+from .checkpoint import (atomic_save, check_architecture, check_spec, load_checkpoint, read_checkpoint,  # noqa: F401
+                         save_checkpoint)
 from .config import LPTConfig
 from .distributed import setup as setup_distributed
-from .modules import make_prior, make_return_head, make_trajectory_generator
+from .factory import (best_chain, build_loss, dataset_spec, make_actor, make_optimizer,  # noqa: F401
+                      make_scheduler, resolve_target)
 from .objectives import LPTLoss
 
 __all__ = [
+    "TrainResult",
+    "train",
+    # re-exported from torchrl_lpt.factory and torchrl_lpt.checkpoint (their old home)
     "dataset_spec",
     "build_loss",
     "make_optimizer",
     "make_scheduler",
     "make_actor",
     "best_chain",
+    "resolve_target",
+    "atomic_save",
     "save_checkpoint",
     "load_checkpoint",
     "read_checkpoint",
     "check_spec",
-    "resolve_target",
-    "TrainResult",
-    "train",
 ]
 
-CHECKPOINT_VERSION = 1
-# What load_checkpoint needs, and what resuming needs on top.
-_MODEL_KEYS = ("model", "spec", "config", "step")
-_RESUME_KEYS = ("optimizer", "scheduler", "chains", "rng")
-# LPTConfig fields that shape the parameters: a resumed run must keep them.
-MODEL_FIELDS = ("n_layers", "n_heads", "hidden", "context_length", "latent_tokens", "latent_dim", "prior",
-                "unet_dim", "unet_dim_mults", "return_hidden", "max_timestep")
 
-
-def _norm(v):
-    return tuple(v) if isinstance(v, (list, tuple)) else v
-
-
-# ----------------------------------------------------------------------------- model
-def dataset_spec(dataset) -> dict:
-    """What a model trained on ``dataset`` needs from it: sizes, normalisation, source."""
-    return {
-        "obs_dim": int(dataset.obs_dim),
-        "action_dim": int(dataset.action_dim),
-        "discrete": bool(dataset.discrete),
-        "n_traj": len(dataset),
-        "max_length": int(dataset.max_length),
-        "source": str(dataset.metadata.get("source", "?")),
-        "return_loc": float(dataset.return_loc),
-        "return_scale": float(dataset.return_scale),
-        "return_max": float(dataset.returns.max()),
-        "obs_loc": dataset.obs_loc.clone(),
-        "obs_scale": dataset.obs_scale.clone(),
-    }
-
-
-def build_loss(spec: dict, cfg: LPTConfig) -> LPTLoss:
-    """Prior ``U_alpha``, generator ``p_beta`` and return head ``p_gamma`` for ``spec``, inside an ``LPTLoss``.
-
-    Args:
-        spec: :func:`dataset_spec` of the training data (or a checkpoint's ``spec``).
-        cfg: the run's config.
-    """
-    latent = cfg.latent_shape
-    prior_kw = dict(dim=cfg.unet_dim, dim_mults=tuple(cfg.unet_dim_mults)) if cfg.prior == "unet" else {}
-    prior = make_prior(latent, cfg.prior, **prior_kw)
-    bound = None if (spec["discrete"] or cfg.action_bound is None) else float(cfg.action_bound)
-    gen = make_trajectory_generator(
-        spec["obs_dim"], spec["action_dim"], latent_shape=latent, context_length=cfg.context_length,
-        hidden=cfg.hidden, n_layers=cfg.n_layers, n_heads=cfg.n_heads, discrete=spec["discrete"],
-        action_low=None if bound is None else -bound, action_high=bound, max_timestep=cfg.max_timestep,
-        obs_loc=spec["obs_loc"], obs_scale=spec["obs_scale"], dropout=cfg.dropout, action_std=cfg.action_std,
-        latent_init=cfg.latent_init, action_token_dropout=cfg.action_token_dropout, attention=cfg.attention,
-    )
-    scale = cfg.return_scale if cfg.return_scale is not None else spec["return_scale"]
-    head = make_return_head(latent, hidden=cfg.return_hidden, sigma=cfg.return_sigma,
-                            return_loc=spec["return_loc"], return_scale=scale)
-    return LPTLoss(prior, gen, head, langevin_steps=cfg.langevin_steps,
-                   langevin_steps_persistent=cfg.langevin_steps_persistent,
-                   langevin_step_size=cfg.langevin_step_size, langevin_grad_clip=cfg.langevin_grad_clip,
-                   return_weight=cfg.return_weight)
-
-
-def make_optimizer(loss: nn.Module, cfg: LPTConfig) -> torch.optim.Optimizer:
-    """AdamW over the three modules (official: ``adamw_torch``, weight decay 1e-4)."""
-    return torch.optim.AdamW(loss.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-
-
-def make_scheduler(optimizer, cfg: LPTConfig, total_steps: int | None = None):
-    """Linear warm-up over ``warmup_ratio * total_steps``, then linear decay to 0 (or constant)."""
-    total = max(int(total_steps if total_steps is not None else cfg.train_steps), 1)
-    warmup = int(cfg.warmup_ratio * total)
-
-    def factor(step: int) -> float:
-        if step < warmup:
-            return (step + 1) / warmup
-        if cfg.lr_decay == "constant":
-            return 1.0
-        return max(0.0, (total - step) / max(total - warmup, 1))
-
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
-
-
-def resolve_target(target, cfg: LPTConfig, spec: dict, ref_scores=None) -> float:
-    """The planning target ``y`` in data units.
-
-    Args:
-        target: a number; ``None`` (the dataset's max return, ``"data_max"``: a return the data
-            reached keeps the plan on the posteriors' manifold); or one of ``"env_target"`` (the
-            preset's official target), ``"data_max"``, ``"ref_max"``.
-    """
-    if target is None:
-        target = "data_max"
-    if isinstance(target, str):
-        if target == "env_target":
-            if cfg.env_target is None:
-                raise ValueError(f"target 'env_target': preset {cfg.name!r} has no env_target")
-            target = cfg.env_target
-        elif target == "data_max":
-            target = spec["return_max"]
-        elif target == "ref_max":
-            if ref_scores is None:
-                raise ValueError("target 'ref_max': the dataset carries no reference scores")
-            target = ref_scores[1]
-        else:
-            try:
-                target = float(target)
-            except ValueError:
-                raise ValueError(f"target return {target!r} is not a number nor one of "
-                                 "'env_target', 'data_max', 'ref_max'") from None
-    target = float(target)
-    if not math.isfinite(target):
-        raise ValueError(f"target return must be finite, got {target!r}")
-    return target
-
-
-def best_chain(chains: dict, returns: torch.Tensor) -> torch.Tensor | None:
-    """The stored chain ``[*latent_shape]`` of the highest-return trajectory that has one (official plan init)."""
-    valid = chains["z0_chain_valid"].bool()
-    if not valid.any():
-        return None
-    masked = torch.where(valid, returns.float(), torch.full_like(returns.float(), -float("inf")))
-    return chains["z0_chain"][int(masked.argmax())].clone()
-
-
-def make_actor(loss: LPTLoss, cfg: LPTConfig, *, target_return: float, guidance_weight: float | None = None,
-               init_chain: torch.Tensor | None = None, plan_init: str | None = None) -> LPTActor:
-    """An eval-mode :class:`LPTActor` sharing the loss module's prior, generator and return head.
-
-    ``plan_init="chain"`` without an ``init_chain`` falls back to noise.
-    """
-    plan_init = plan_init or cfg.plan_init
-    if plan_init == "chain" and init_chain is None:
-        plan_init = "noise"
-    actor = LPTActor(
-        loss.prior, loss.trajectory_generator, loss.return_head, target_return=target_return,
-        guidance_weight=cfg.guidance_weight if guidance_weight is None else guidance_weight,
-        langevin_steps=cfg.plan_langevin_steps, langevin_step_size=cfg.plan_step_size,
-        plan_init=plan_init, init_chain=init_chain if plan_init == "chain" else None,
-    )
-    return actor.eval()
-
-
-# ------------------------------------------------------------------------ checkpoints
-def _all_rows(rb) -> torch.Tensor:
-    return torch.arange(len(rb.storage))  # one row per trajectory (TrajectoryDataset.replay_buffer)
-
-
-def _chain_columns(rb) -> dict:
-    rows = rb.storage.get(_all_rows(rb)).select("z0_chain", "z0_chain_valid")
-    return {"z0_chain": rows["z0_chain"].clone(), "z0_chain_valid": rows["z0_chain_valid"].clone()}
-
-
-def _set_chain_columns(rb, chains: dict) -> None:
-    index = _all_rows(rb)
-    expected = rb.storage.get(index[:1])["z0_chain"].shape[1:]
-    if tuple(chains["z0_chain"].shape) != (len(index), *expected):
-        raise ValueError(f"checkpoint chains have shape {tuple(chains['z0_chain'].shape)}, the replay buffer "
-                         f"expects {(len(index), *expected)} (n_traj, *latent_shape)")
-    rb.storage.set(index, TensorDict({"z0_chain": chains["z0_chain"], "z0_chain_valid": chains["z0_chain_valid"]},
-                                     batch_size=[len(index)]))
-
-
-def save_checkpoint(path, *, loss, optimizer, scheduler, step: int, chains: dict, spec: dict, cfg: LPTConfig,
-                    extra: dict | None = None) -> Path:
-    """Write a checkpoint atomically: ``PATH.tmp`` first, then ``os.replace`` onto ``PATH``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {
-        "version": CHECKPOINT_VERSION,
-        "model": loss.state_dict(),
-        "optimizer": optimizer.state_dict() if optimizer is not None else None,
-        "scheduler": scheduler.state_dict() if scheduler is not None else None,
-        "step": int(step),
-        "chains": chains,
-        "spec": spec,
-        "config": cfg.to_dict(),
-        "rng": torch.get_rng_state(),
-        "extra": extra or {},
-    }
-    return atomic_save(state, path)
-
-
-def atomic_save(obj, path) -> Path:
-    """``torch.save`` to ``PATH.tmp``, flush it to disk, then ``os.replace`` it onto ``PATH``.
-
-    A process killed at any point (even ``kill -9``) leaves either the previous ``PATH``
-    or the new one, never half a file; a stale ``PATH.tmp`` is overwritten by the next save.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())  # the rename must not reach the disk before the data (power loss)
-    os.replace(tmp, path)
-    if hasattr(os, "O_DIRECTORY"):  # POSIX: make the rename itself durable
-        fd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    return path
-
-
-def read_checkpoint(path, *, resume: bool = False) -> dict:
-    """The raw state of a checkpoint file, checked: ``ValueError`` naming the file if it is cut
-    short, not a torch file, or not a torchrl_lpt checkpoint (``resume``: one that can be continued)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # a cut zip archive, a pickle of something else, ...: torch raises many kinds
-        reason = str(err).strip().splitlines()[0].split(". ")[0] if str(err).strip() else type(err).__name__
-        raise ValueError(
-            f"checkpoint {path} cannot be read ({reason}): the file is truncated or not a torch checkpoint "
-            f"({path.stat().st_size} bytes). Our own writes never leave a cut file (they go through "
-            f"{path.name}.tmp), so it was copied or replaced partially; delete it to start over."
-        ) from None
-    needed = _MODEL_KEYS + (_RESUME_KEYS if resume else ())
-    missing = [k for k in needed if not isinstance(state, dict) or state.get(k) is None]
-    if missing:
-        what = f"a dict with keys {sorted(state)}" if isinstance(state, dict) else f"a {type(state).__name__}"
-        raise ValueError(f"{path} is not a torchrl_lpt {'training ' if resume else ''}checkpoint: it lacks "
-                         f"{missing} (it holds {what}); expected the output of save_checkpoint / train()")
-    if state.get("version", CHECKPOINT_VERSION) > CHECKPOINT_VERSION:
-        raise ValueError(f"checkpoint {path} has format version {state['version']}; this torchrl_lpt reads "
-                         f"version {CHECKPOINT_VERSION} and older")
-    return state
-
-
-def check_spec(saved: dict, current: dict, where: str = "checkpoint") -> None:
-    """Raise ``ValueError`` if the data ``current`` does not match the data a checkpoint was trained on."""
-    diffs = [f"{k}: {where} has {saved.get(k)!r}, the dataset has {current.get(k)!r}"
-             for k in ("obs_dim", "action_dim", "discrete", "n_traj") if saved.get(k) != current.get(k)]
-    if diffs:
-        raise ValueError(f"{where} was trained on data with another observation/action spec "
-                         f"(trained on {saved.get('source')!r}, given {current.get('source')!r}): "
-                         + "; ".join(diffs))
-
-
-def load_checkpoint(path, spec: dict | None = None) -> tuple[LPTLoss, LPTConfig, dict]:
-    """Rebuild the model of a checkpoint. Returns ``(loss_module, config, raw_state)``.
-
-    Args:
-        spec: when given (:func:`dataset_spec` of the data at hand), it must match the checkpoint's.
-    """
-    path = Path(path)
-    state = read_checkpoint(path)
-    if spec is not None:
-        check_spec(state["spec"], spec, where=f"checkpoint {path}")
-    cfg = LPTConfig.from_dict(state["config"])
-    loss = build_loss(state["spec"], cfg)
-    loss.load_state_dict(state["model"])
-    return loss, cfg, state
-
-
-# ------------------------------------------------------------------------------ train
 class _StopOnInterrupt:
     """Ctrl-C (SIGINT) during training: the first one lets the current step finish, then
     :func:`train` saves a checkpoint and raises ``KeyboardInterrupt``; a second one
@@ -357,7 +99,7 @@ class TrainResult:
     wall_time: float = 0.0
 
     def chains(self) -> dict:
-        return _chain_columns(self.replay_buffer)
+        return chain_columns(self.replay_buffer)
 
 
 def _log(logger, metrics: dict, step: int) -> None:
@@ -467,16 +209,11 @@ def train(
         state = read() if ddp is None else ddp.broadcast_from_main(read)
     if state is not None:
         check_spec(state["spec"], spec, where=f"checkpoint {ckpt_path}")
-        saved_cfg = state.get("config", {})
-        arch = [f"{k}: checkpoint {saved_cfg.get(k)!r}, config {getattr(cfg, k)!r}" for k in MODEL_FIELDS
-                if k in saved_cfg and _norm(saved_cfg[k]) != _norm(getattr(cfg, k))]
-        if arch:
-            raise ValueError(f"checkpoint {ckpt_path} has another model architecture than the config: "
-                             + "; ".join(arch))
+        check_architecture(state.get("config", {}), cfg, where=f"checkpoint {ckpt_path}")
         loss.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
-        _set_chain_columns(rb, state["chains"])  # every rank: all rows (it samples its own)
+        set_chain_columns(rb, state["chains"])  # every rank: all rows (it samples its own)
         start = int(state["step"])  # the LR schedule now spans `steps` (it may differ from the first run's)
         history = list(state.get("extra", {}).get("history", []))
         rng_ranks = state.get("extra", {}).get("rng_ranks")
@@ -490,7 +227,7 @@ def train(
 
     def chains():
         """The chain columns with every rank's rows (on rank 0; ``None`` on the others). Collective."""
-        return _chain_columns(rb) if ddp is None else ddp.gather_chains(_chain_columns(rb))
+        return chain_columns(rb) if ddp is None else ddp.gather_chains(chain_columns(rb))
 
     def save(step):
         if ckpt_path is None:
@@ -584,7 +321,7 @@ def train(
     if ddp is not None:  # the returned buffer of rank 0 holds every rank's chains (TrainResult.chains)
         columns = chains()
         if main:
-            _set_chain_columns(rb, columns)
+            set_chain_columns(rb, columns)
     loss.eval().cpu()
     return TrainResult(loss=loss, replay_buffer=rb, cfg=cfg, spec=spec, step=total, history=history,
                        checkpoint=ckpt_path, wall_time=time.perf_counter() - t0)

@@ -48,7 +48,7 @@ import torch
 from torch import nn
 
 from ..eval import evaluate, keep_num_threads
-from ..train import atomic_save
+from ..checkpoint import atomic_save
 from ..data.references import D4RL_REF_SCORES
 
 __all__ = [

@@ -1,0 +1,162 @@
+"""Builds LPT's parts from a dataset's spec and an :class:`~torchrl_lpt.config.LPTConfig`: one factory for
+the library (:func:`~torchrl_lpt.train.train`, :func:`~torchrl_lpt.checkpoint.load_checkpoint`), the
+examples and the benchmarks.
+
+* :func:`dataset_spec` -- what a model needs from its training data (sizes, normalisation, source).
+* :func:`build_loss` -- prior ``U_alpha``, trajectory generator ``p_beta`` and return head ``p_gamma``
+  inside an :class:`~torchrl_lpt.LPTLoss` (the loss owns the three modules, so ``loss.state_dict()``
+  is the model).
+* :func:`make_optimizer` / :func:`make_scheduler` -- AdamW and the linear warm-up / decay schedule.
+* :func:`resolve_target` / :func:`best_chain` / :func:`make_actor` -- the planning target ``y``, the
+  plan's warm start, and the :class:`~torchrl_lpt.actor.LPTActor` sharing the loss's modules.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .actor import LPTActor
+from .config import LPTConfig
+from .modules import make_prior, make_return_head, make_trajectory_generator
+from .objectives import LPTLoss
+
+__all__ = [
+    "MODEL_FIELDS",
+    "dataset_spec",
+    "build_loss",
+    "make_optimizer",
+    "make_scheduler",
+    "resolve_target",
+    "best_chain",
+    "make_actor",
+]
+
+# LPTConfig fields that shape the parameters: a resumed run must keep them.
+MODEL_FIELDS = ("n_layers", "n_heads", "hidden", "context_length", "latent_tokens", "latent_dim", "prior",
+                "unet_dim", "unet_dim_mults", "return_hidden", "max_timestep")
+
+
+def dataset_spec(dataset) -> dict:
+    """What a model trained on ``dataset`` needs from it: sizes, normalisation, source."""
+    return {
+        "obs_dim": int(dataset.obs_dim),
+        "action_dim": int(dataset.action_dim),
+        "discrete": bool(dataset.discrete),
+        "n_traj": len(dataset),
+        "max_length": int(dataset.max_length),
+        "source": str(dataset.metadata.get("source", "?")),
+        "return_loc": float(dataset.return_loc),
+        "return_scale": float(dataset.return_scale),
+        "return_max": float(dataset.returns.max()),
+        "obs_loc": dataset.obs_loc.clone(),
+        "obs_scale": dataset.obs_scale.clone(),
+    }
+
+
+def build_loss(spec: dict, cfg: LPTConfig) -> LPTLoss:
+    """Prior ``U_alpha``, generator ``p_beta`` and return head ``p_gamma`` for ``spec``, inside an ``LPTLoss``.
+
+    Args:
+        spec: :func:`dataset_spec` of the training data (or a checkpoint's ``spec``).
+        cfg: the run's config.
+    """
+    latent = cfg.latent_shape
+    prior_kw = dict(dim=cfg.unet_dim, dim_mults=tuple(cfg.unet_dim_mults)) if cfg.prior == "unet" else {}
+    prior = make_prior(latent, cfg.prior, **prior_kw)
+    bound = None if (spec["discrete"] or cfg.action_bound is None) else float(cfg.action_bound)
+    gen = make_trajectory_generator(
+        spec["obs_dim"], spec["action_dim"], latent_shape=latent, context_length=cfg.context_length,
+        hidden=cfg.hidden, n_layers=cfg.n_layers, n_heads=cfg.n_heads, discrete=spec["discrete"],
+        action_low=None if bound is None else -bound, action_high=bound, max_timestep=cfg.max_timestep,
+        obs_loc=spec["obs_loc"], obs_scale=spec["obs_scale"], dropout=cfg.dropout, action_std=cfg.action_std,
+        latent_init=cfg.latent_init, action_token_dropout=cfg.action_token_dropout, attention=cfg.attention,
+    )
+    scale = cfg.return_scale if cfg.return_scale is not None else spec["return_scale"]
+    head = make_return_head(latent, hidden=cfg.return_hidden, sigma=cfg.return_sigma,
+                            return_loc=spec["return_loc"], return_scale=scale)
+    return LPTLoss(prior, gen, head, langevin_steps=cfg.langevin_steps,
+                   langevin_steps_persistent=cfg.langevin_steps_persistent,
+                   langevin_step_size=cfg.langevin_step_size, langevin_grad_clip=cfg.langevin_grad_clip,
+                   return_weight=cfg.return_weight)
+
+
+def make_optimizer(loss: nn.Module, cfg: LPTConfig) -> torch.optim.Optimizer:
+    """AdamW over the three modules (official: ``adamw_torch``, weight decay 1e-4)."""
+    return torch.optim.AdamW(loss.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+
+def make_scheduler(optimizer, cfg: LPTConfig, total_steps: int | None = None):
+    """Linear warm-up over ``warmup_ratio * total_steps``, then linear decay to 0 (or constant)."""
+    total = max(int(total_steps if total_steps is not None else cfg.train_steps), 1)
+    warmup = int(cfg.warmup_ratio * total)
+
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        if cfg.lr_decay == "constant":
+            return 1.0
+        return max(0.0, (total - step) / max(total - warmup, 1))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def resolve_target(target, cfg: LPTConfig, spec: dict, ref_scores=None) -> float:
+    """The planning target ``y`` in data units.
+
+    Args:
+        target: a number; ``None`` (the dataset's max return, ``"data_max"``: a return the data
+            reached keeps the plan on the posteriors' manifold); or one of ``"env_target"`` (the
+            preset's official target), ``"data_max"``, ``"ref_max"``.
+    """
+    if target is None:
+        target = "data_max"
+    if isinstance(target, str):
+        if target == "env_target":
+            if cfg.env_target is None:
+                raise ValueError(f"target 'env_target': preset {cfg.name!r} has no env_target")
+            target = cfg.env_target
+        elif target == "data_max":
+            target = spec["return_max"]
+        elif target == "ref_max":
+            if ref_scores is None:
+                raise ValueError("target 'ref_max': the dataset carries no reference scores")
+            target = ref_scores[1]
+        else:
+            try:
+                target = float(target)
+            except ValueError:
+                raise ValueError(f"target return {target!r} is not a number nor one of "
+                                 "'env_target', 'data_max', 'ref_max'") from None
+    target = float(target)
+    if not math.isfinite(target):
+        raise ValueError(f"target return must be finite, got {target!r}")
+    return target
+
+
+def best_chain(chains: dict, returns: torch.Tensor) -> torch.Tensor | None:
+    """The stored chain ``[*latent_shape]`` of the highest-return trajectory that has one (official plan init)."""
+    valid = chains["z0_chain_valid"].bool()
+    if not valid.any():
+        return None
+    masked = torch.where(valid, returns.float(), torch.full_like(returns.float(), -float("inf")))
+    return chains["z0_chain"][int(masked.argmax())].clone()
+
+
+def make_actor(loss: LPTLoss, cfg: LPTConfig, *, target_return: float, guidance_weight: float | None = None,
+               init_chain: torch.Tensor | None = None, plan_init: str | None = None) -> LPTActor:
+    """An eval-mode :class:`LPTActor` sharing the loss module's prior, generator and return head.
+
+    ``plan_init="chain"`` without an ``init_chain`` falls back to noise.
+    """
+    plan_init = plan_init or cfg.plan_init
+    if plan_init == "chain" and init_chain is None:
+        plan_init = "noise"
+    actor = LPTActor(
+        loss.prior, loss.trajectory_generator, loss.return_head, target_return=target_return,
+        guidance_weight=cfg.guidance_weight if guidance_weight is None else guidance_weight,
+        langevin_steps=cfg.plan_langevin_steps, langevin_step_size=cfg.plan_step_size,
+        plan_init=plan_init, init_chain=init_chain if plan_init == "chain" else None,
+    )
+    return actor.eval()
