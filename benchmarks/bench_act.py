@@ -10,15 +10,7 @@ import dataclasses
 import statistics
 import time
 
-from .common import HOPPER, HOPPER_SPLIT, ModelConfig, Table, build_model, measure, peak_rss_mb
-
-
-def make_actor(cfg: ModelConfig, *, kv_cache: bool = True, plan_steps: int | None = None):
-    from torchrl_lpt.actor import LPTActor
-
-    prior, gen, head = build_model(cfg)
-    return LPTActor(prior, gen, head, target_return=1.0, kv_cache=kv_cache,
-                    langevin_steps=cfg.plan_steps if plan_steps is None else plan_steps).eval()
+from .common import HOPPER, HOPPER_SPLIT, Table, build_model, make_actor, measure, peak_rss_mb, runner
 
 
 def measure_plan(spec: dict) -> dict:
@@ -96,9 +88,7 @@ def measure_full_history(spec: dict) -> dict:
 
 def tables(*, threads: int = 1, quick: bool = False, tune_malloc: bool = True, isolated: bool = True,
            configs=(HOPPER, HOPPER_SPLIT), n_envs: int = 16, episode: int = 1000) -> tuple[list, list]:
-    from .bench_train import _runner
-
-    run, raw = _runner(isolated), []
+    run, raw = runner(isolated), []
     common = dict(threads=threads, tune_malloc=tune_malloc)
 
     plan = Table(f"Planning: z ~ p(z0 | y) ({configs[0].plan_steps} Langevin steps through the UNet prior), "

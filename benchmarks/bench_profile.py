@@ -10,7 +10,7 @@ import argparse
 import dataclasses
 import time
 
-from .common import HOPPER, ModelConfig, Table
+from .common import HOPPER, ModelConfig, Table, make_actor, runner, train_step
 
 CATEGORIES = [
     "MLP GEMMs", "MLP ReLU", "other GEMMs (qkv, proj, cross-attn q/kv/proj, embeddings)",
@@ -86,8 +86,6 @@ def measure_profile(spec: dict) -> dict:
     import torch
     from tensordict import TensorDict
 
-    from .bench_act import make_actor
-    from .bench_train import train_step
     from .common import config_from_dict
 
     cfg = config_from_dict(spec["cfg"])
@@ -111,9 +109,7 @@ def measure_profile(spec: dict) -> dict:
 
 def tables(*, threads: int = 1, quick: bool = False, tune_malloc: bool = True, isolated: bool = True,
            cfg: ModelConfig = HOPPER, batch: int = 4, T: int = 1000, n_envs: int = 16):
-    from .bench_train import _runner
-
-    run = _runner(isolated)
+    run = runner(isolated)
     r = run("profile", dict(cfg=dataclasses.asdict(cfg), batch=batch, T=T, n_envs=n_envs,
                             act_steps=20 if quick else 50, threads=threads, tune_malloc=tune_malloc))
     t = Table(f"Profile: where the time goes ({cfg.label()}, {threads} thread(s))",

@@ -8,30 +8,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from .common import HOPPER, HOPPER_SPLIT, ModelConfig, Table, build_model, measure, peak_rss_mb, rss_mb, \
-    run_isolated, setup, trajectory_batch
-
-
-def train_step(cfg: ModelConfig, generator: str, batch: int, T: int, bf16: bool = False):
-    """A closure running one training step of ``cfg`` on a fixed random batch ``[batch, T]``."""
-    import torch
-
-    from torchrl_lpt import LPTLoss
-
-    prior, gen, head = build_model(cfg, generator=generator)
-    loss = LPTLoss(prior, gen, head, langevin_steps=cfg.langevin_steps,
-                   langevin_steps_persistent=cfg.langevin_steps)
-    opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
-    td = trajectory_batch(cfg, batch, T)
-
-    def step():
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = loss(td)
-        opt.zero_grad()
-        (out["loss_action"] + out["loss_return"]).backward()
-        opt.step()
-
-    return step
+from .common import HOPPER, HOPPER_SPLIT, ModelConfig, Table, measure, peak_rss_mb, rss_mb, runner, train_step
 
 
 def measure_train(spec: dict) -> dict:
@@ -62,7 +39,7 @@ def table(*, threads: int = 1, quick: bool = False, tune_malloc: bool = True, is
             "peak RSS MB", "RSS over base MB", "speed-up (wall)", "speed-up (CPU)"]
     t = Table(f"Training step (LPTLoss + backward + Adam), T={T}, {threads} thread(s)", cols)
     raw = []
-    run = _runner(isolated)
+    run = runner(isolated)
     for batch in batches:
         reps = 1 if quick else (3 if batch <= 4 else 2)
         common = dict(batch=batch, T=T, repeats=reps, warmup=1, threads=threads, tune_malloc=tune_malloc)
@@ -106,7 +83,7 @@ def scaling_table(*, threads: int = 1, quick: bool = False, tune_malloc: bool = 
     t = Table(f"Scaling with trajectory length, batch {batch}, {cfg.label()}, {threads} thread(s)",
               ["implementation", "T", "step wall s", "step CPU s", "CPU s / 1000 steps", "vs T=1000 (CPU)",
                "peak RSS MB", "RSS over base MB"])
-    raw, run = [], _runner(isolated)
+    raw, run = [], runner(isolated)
     results = {}
     for kind, Ts in (("ours", lengths), ("dense-sdpa", dense_lengths)):
         for T in Ts:
@@ -124,18 +101,6 @@ def scaling_table(*, threads: int = 1, quick: bool = False, tune_malloc: bool = 
     t.notes.append("linear: CPU s / 1000 steps stays flat (it falls where the fixed costs -- UNet prior, "
                    "optimizer -- weigh more); dense: grows with T. Target: T=4000 <= 4.5x T=1000.")
     return t, raw
-
-
-def _runner(isolated: bool):
-    def run(task, spec):
-        if isolated:
-            return run_isolated(task, spec)
-        from .worker import TASKS
-
-        setup(spec.get("threads", 1), spec.get("tune_malloc", True))
-        return TASKS[task](spec)
-
-    return run
 
 
 if __name__ == "__main__":

@@ -1,4 +1,6 @@
-"""Shared pieces of the benchmarks: the configuration, model builders, timing, memory, machine info.
+"""Shared pieces of the benchmarks: the configuration, model builders, the measured closures (a training
+step, an actor), the task table, timing, memory, machine info. The ``bench_*`` modules import this one
+and never each other; :mod:`benchmarks.worker` runs one task of :data:`TASKS` in a fresh process.
 
 Every measurement runs in a fresh Python process (:func:`run_isolated`) so that its
 peak RSS (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) is its own, and reports
@@ -9,6 +11,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import importlib
 import json
 import os
 import platform
@@ -128,6 +131,36 @@ def trajectory_batch(cfg: ModelConfig, batch: int, T: int, seed: int = 0):
     }, [batch])
 
 
+def train_step(cfg: ModelConfig, generator: str, batch: int, T: int, bf16: bool = False):
+    """A closure running one training step of ``cfg`` on a fixed random batch ``[batch, T]``."""
+    import torch
+
+    from torchrl_lpt import LPTLoss
+
+    prior, gen, head = build_model(cfg, generator=generator)
+    loss = LPTLoss(prior, gen, head, langevin_steps=cfg.langevin_steps,
+                   langevin_steps_persistent=cfg.langevin_steps)
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
+    td = trajectory_batch(cfg, batch, T)
+
+    def step():
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = loss(td)
+        opt.zero_grad()
+        (out["loss_action"] + out["loss_return"]).backward()
+        opt.step()
+
+    return step
+
+
+def make_actor(cfg: ModelConfig, *, kv_cache: bool = True, plan_steps: int | None = None):
+    from torchrl_lpt.actor import LPTActor
+
+    prior, gen, head = build_model(cfg)
+    return LPTActor(prior, gen, head, target_return=1.0, kv_cache=kv_cache,
+                    langevin_steps=cfg.plan_steps if plan_steps is None else plan_steps).eval()
+
+
 def measure(fn, *, repeats: int, warmup: int = 1) -> dict:
     """Run ``fn`` ``warmup`` times, then ``repeats`` times; medians of wall and CPU seconds."""
     for _ in range(warmup):
@@ -163,6 +196,36 @@ def run_isolated(task: str, spec: dict, *, timeout: float = 1800) -> dict:
     if out.returncode != 0:
         raise RuntimeError(f"benchmark worker {task} {spec} failed:\n{out.stderr[-4000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+# Worker tasks, by name -> "module:function" (resolved on use, so that no bench_* module imports another).
+TASKS: dict[str, str] = {
+    "train": "benchmarks.bench_train:measure_train",
+    "plan": "benchmarks.bench_act:measure_plan",
+    "act": "benchmarks.bench_act:measure_act",
+    "full_history": "benchmarks.bench_act:measure_full_history",
+    "profile": "benchmarks.bench_profile:measure_profile",
+}
+
+
+def run_task(task: str, spec: dict) -> dict:
+    """Run worker task ``task`` (a key of :data:`TASKS`) in this process; returns its result dict."""
+    if task not in TASKS:
+        raise SystemExit(f"unknown task {task!r}; expected one of {sorted(TASKS)}")
+    module, function = TASKS[task].split(":")
+    return getattr(importlib.import_module(module), function)(spec)
+
+
+def runner(isolated: bool):
+    """``run(task, spec) -> dict``: in a fresh interpreter (:func:`run_isolated`, its own peak RSS) or, for
+    smoke tests, in this process after :func:`setup`."""
+    def run(task, spec):
+        if isolated:
+            return run_isolated(task, spec)
+        setup(spec.get("threads", 1), spec.get("tune_malloc", True))
+        return run_task(task, spec)
+
+    return run
 
 
 def machine_info(threads: int) -> dict:

@@ -66,7 +66,7 @@ class DenseReferenceGenerator(nn.Module):
             x = x + attn.drop(attn.proj(y))
             x = x + block.cross(block.ln2(x), zt)
             x = x + block.mlp(block.ln3(x))
-        return g._action_output(x[:, 0::2])
+        return g.action_output(x[:, 0::2])
 
     def step_log_prob(self, pred, action, mask=None, action_mask=None):
         return self.generator.step_log_prob(pred, action, mask, action_mask)

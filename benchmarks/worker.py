@@ -7,18 +7,7 @@ from __future__ import annotations
 import json
 import sys
 
-from .bench_act import measure_act, measure_full_history, measure_plan
-from .bench_profile import measure_profile
-from .bench_train import measure_train
-from .common import setup
-
-TASKS = {
-    "train": measure_train,
-    "plan": measure_plan,
-    "act": measure_act,
-    "full_history": measure_full_history,
-    "profile": measure_profile,
-}
+from .common import TASKS, run_task, setup
 
 
 def main(argv: list[str]) -> None:
@@ -26,7 +15,7 @@ def main(argv: list[str]) -> None:
     if task not in TASKS:
         raise SystemExit(f"unknown task {task!r}; expected one of {sorted(TASKS)}")
     setup(spec.get("threads", 1), spec.get("tune_malloc", True))
-    print(json.dumps(TASKS[task](spec)))
+    print(json.dumps(run_task(task, spec)))
 
 
 if __name__ == "__main__":

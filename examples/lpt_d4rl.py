@@ -48,7 +48,7 @@ import torch
 from torchrl_lpt import plots
 from torchrl_lpt.checkpoint import atomic_save
 from torchrl_lpt.config import apply_overrides
-from torchrl_lpt.data import TrajectoryDataset, minari_io
+from torchrl_lpt.data import CropToLongest, TrajectoryDataset, minari_io
 from torchrl_lpt.diagnostics import diagnose_dataset
 from torchrl_lpt.distributed import launched_by_torchrun, setup as setup_distributed
 from torchrl_lpt.eval import aggregate_seeds, evaluate
@@ -405,17 +405,13 @@ def figures(out: Path, dataset, maze_name, run: dict, n: int = 10) -> None:
             xy.append(roll["observation"][e, :stop, :2].numpy())
         plots.maze_trajectories(maze_name, train_xy, xy, out / "maze_trajectories.png")
     idx = torch.randperm(len(dataset))[:200]
-    batch = dataset.data[idx]
-    longest = int(batch["length"].max())
-    for k in ("observation", "action", "mask", "action_mask"):
-        if k in batch.keys():
-            batch[k] = batch[k][:, :longest]
+    batch = CropToLongest()(dataset.data[idx])  # the step keys cut to the longest of the 200
     loss = result.loss
     z0_train = plots.posterior_z0(loss, batch)
     roll = run["rollouts"]["LPT"][0]
     z0_plan = roll["next", "lpt_z0"][:, 0]
     with torch.no_grad():
-        z_train, z_plan = loss._z(z0_train), loss._z(z0_plan)
+        z_train, z_plan = loss.latent(z0_train), loss.latent(z0_plan)
     plots.latent_tsne(z0_train, z0_plan, z_train, z_plan, out / "latent_tsne.png",
                       train_returns=batch["return"].numpy())
 

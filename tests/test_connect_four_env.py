@@ -12,11 +12,10 @@ from torchrl_lpt.envs.connect_four import (
     ConnectFourGame,
     decode_observation,
     encode_observation,
-    has_four,
     legal_columns,
     remap_illegal,
 )
-from torchrl_lpt.envs.connect_four_solver import ConnectFourSolver, play_moves
+from torchrl_lpt.envs.connect_four_solver import ConnectFourSolver, has_four_each, play_moves
 
 # A full board without any four in a row (found by a seeded random search; 0-indexed columns,
 # agent on even plies): the game is a draw after the opponent's 21st stone.
@@ -48,7 +47,7 @@ def test_agent_wins_in_every_direction(agent_cols, opp_cols, last):
     assert [r["done"][0] for r in out] == [False] * (len(agent_cols) - 1) + [True], last
     assert out[-1]["reward"][0] == 1.0
     assert out[-1]["opponent_column"][0] == -1  # no reply after a winning move
-    assert has_four(game.agent)[0] and not has_four(game.agent ^ game.mask)[0]
+    assert has_four_each(game.agent)[0] and not has_four_each(game.agent ^ game.mask)[0]
 
 
 def test_opponent_win_gives_minus_one():

@@ -9,7 +9,7 @@ import torch
 from torchrl_lpt import write_back_chains
 from torchrl_lpt.presets import get_preset
 from torchrl_lpt.data import Episode, TrajectoryDataset, write_minari_dataset
-from torchrl_lpt.data.memmap import _plain, load_memmap, minari_to_memmap, write_memmap
+from torchrl_lpt.data.memmap import json_value, load_memmap, minari_to_memmap, write_memmap
 from torchrl_lpt.train import train
 
 CFG = get_preset("maze2d-umaze", hidden=16, n_heads=2, latent_dim=8, batch_size=3, langevin_steps=2, prior="mlp")
@@ -29,7 +29,7 @@ def assert_same_dataset(a: TrajectoryDataset, b: TrajectoryDataset, exact_stats=
     tol = dict(rtol=0, atol=0) if exact_stats else dict(rtol=1e-6, atol=1e-7)
     torch.testing.assert_close(a.obs_loc, b.obs_loc, **tol)
     torch.testing.assert_close(a.obs_scale, b.obs_scale, **tol)
-    as_json = json.loads(json.dumps(a.metadata, default=_plain))  # the folder keeps metadata as JSON
+    as_json = json.loads(json.dumps(a.metadata, default=json_value))  # the folder keeps metadata as JSON
     assert (a.return_loc, a.return_scale, a.n_actions, as_json) == (b.return_loc, b.return_scale, b.n_actions,
                                                                     b.metadata)
 

@@ -448,3 +448,20 @@ def test_checkpoint_chain_columns_round_trip_through_the_buffer():
     with pytest.raises(ValueError, match="checkpoint chains have shape"):
         set_chain_columns(rb, {"z0_chain": torch.zeros(3, 4, 2), "z0_chain_valid": torch.zeros(3, dtype=torch.bool)})
 
+
+@pytest.mark.filterwarnings("ignore:last_cursor is None")  # torchrl: a storage written with set(), not extend()
+def test_length_sampler_weights_survive_rb_dumps_and_loads(tmp_path):
+    from torchrl_lpt.data import LengthProportionalSampler
+
+    rng = np.random.default_rng(0)
+    episodes = [Episode(rng.normal(size=(t, 3)).astype(np.float32), rng.normal(size=(t, 2)).astype(np.float32),
+                        np.ones(t)) for t in (3, 5, 4)]
+    ds = TrajectoryDataset.from_episodes(episodes)
+    rb = ds.replay_buffer(2, sampler=LengthProportionalSampler(torch.tensor([1.0, 0.0, 0.0])))
+    rb.dumps(tmp_path / "rb")
+    other = ds.replay_buffer(2, sampler=LengthProportionalSampler(torch.tensor([0.0, 1.0, 1.0])))
+    other.loads(tmp_path / "rb")
+    assert torch.equal(other.sampler.weights, torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+    assert (other.sample()["index"] == 0).all()  # the restored weights draw the rows
+    with pytest.raises(FileNotFoundError, match="LengthProportionalSampler.dumps"):
+        LengthProportionalSampler(torch.ones(3)).loads(tmp_path)

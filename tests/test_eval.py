@@ -8,7 +8,7 @@ from tensordict import TensorDict
 
 from torchrl_lpt.data.references import normalized_score
 from torchrl_lpt.envs.pointmaze import make_pointmaze_torchrl_env
-from torchrl_lpt.eval import EvalResult, _success, aggregate_seeds, evaluate, mean_std
+from torchrl_lpt.eval import EvalResult, aggregate_seeds, episode_success, evaluate, mean_std
 
 pytest.importorskip("gymnasium_robotics")
 
@@ -50,13 +50,13 @@ def test_success_from_info_or_positive_reward():
     valid = torch.tensor([[True, True, False], [True, True, True]])
     roll = TensorDict({"next": TensorDict({"reward": torch.tensor([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])[..., None]},
                                           [2, 3])}, [2, 3])
-    assert _success(roll, valid, "reward").tolist() == [False, True]  # the reward after the first done does not count
-    assert _success(roll, valid, "auto") is None  # no success key: the env defines no success, reward > 0 is not one
+    assert episode_success(roll, valid, "reward").tolist() == [False, True]  # the reward after the first done does not count
+    assert episode_success(roll, valid, "auto") is None  # no success key: the env defines no success, reward > 0 is not one
     with pytest.raises(KeyError, match="success_from='info'"):
-        _success(roll, valid, "info")
+        episode_success(roll, valid, "info")
     roll["next", "success"] = torch.tensor([[True, False, False], [False, False, False]])[..., None]
-    assert _success(roll, valid, "auto").tolist() == [True, False]
-    assert _success(roll, valid, None) is None
+    assert episode_success(roll, valid, "auto").tolist() == [True, False]
+    assert episode_success(roll, valid, None) is None
 
 
 def test_success_only_where_the_env_defines_it():

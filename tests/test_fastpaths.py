@@ -13,7 +13,7 @@ from torchrl_lpt.actor import LPTActor
 from torchrl_lpt.modules import TrajectoryGenerator, make_prior, make_return_head, make_trajectory_generator
 from torchrl_lpt.modules.attention import pad_to_blocks, window_attention_padded
 from torchrl_lpt.modules.cache import TrajectoryKVCache
-from torchrl_lpt.modules.prior import _mish
+from torchrl_lpt.modules.prior import mish as lean_mish
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/ lives at the repo root
 from benchmarks.reference import DenseReferenceGenerator  # noqa: E402
@@ -305,9 +305,9 @@ def test_kv_cache_in_a_collector():
 
 def test_mish_equals_aten_mish():
     x = torch.cat([torch.linspace(-100, 100, 2001), torch.randn(1000) * 3]).double().requires_grad_()
-    torch.testing.assert_close(_mish(x), F.mish(x), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(lean_mish(x), F.mish(x), rtol=1e-12, atol=1e-12)
     g = torch.randn_like(x)
-    torch.testing.assert_close(torch.autograd.grad(_mish(x), x, g)[0], torch.autograd.grad(F.mish(x), x, g)[0],
+    torch.testing.assert_close(torch.autograd.grad(lean_mish(x), x, g)[0], torch.autograd.grad(F.mish(x), x, g)[0],
                                rtol=1e-10, atol=1e-12)
 
 
@@ -316,18 +316,18 @@ def test_mish_without_gradient_and_in_float32():
     # float32: t = (1 - s^2) / (1 + s^2) loses its digits to cancellation where mish(x) ~ x e^x is
     # below ~1e-6 in size (x < -15), hence the absolute tolerance
     with torch.no_grad():
-        torch.testing.assert_close(_mish(x), F.mish(x), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(lean_mish(x), F.mish(x), rtol=1e-5, atol=1e-5)
     x64 = x.double().requires_grad_()
     ref, = torch.autograd.grad(F.mish(x64).sum(), x64)
     x32 = x.clone().requires_grad_()
-    out, = torch.autograd.grad(_mish(x32).sum(), x32)
+    out, = torch.autograd.grad(lean_mish(x32).sum(), x32)
     torch.testing.assert_close(out.double(), ref, rtol=1e-5, atol=1e-5)
 
 
 def _unet_prior_with_mish(monkeypatch, mish, seed=0):
     import torchrl_lpt.modules.prior as prior_module
 
-    monkeypatch.setattr(prior_module, "_mish", mish)
+    monkeypatch.setattr(prior_module, "mish", mish)
     torch.manual_seed(seed)
     prior = make_prior((2, 12), dim=4, dim_mults=(1, 2, 4)).double()
     with torch.no_grad():  # the last conv is zero-initialised: make the UNet's own gradient non-zero
@@ -349,7 +349,7 @@ def test_unet_planning_gradient_equals_aten_mish_reference(monkeypatch):
     head = make_return_head((2, 12)).double()
     z0, y = torch.randn(5, 2, 12, dtype=torch.float64) * 2, torch.randn(5, dtype=torch.float64)
     results = []
-    for mish in (_mish, F.mish):
+    for mish in (lean_mish, F.mish):
         prior = _unet_prior_with_mish(monkeypatch, mish)
         target = plan_log_prob(prior, head.module, y, guidance_weight=3.0)
         with frozen_parameters(prior, head):

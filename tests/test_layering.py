@@ -135,3 +135,16 @@ def test_the_old_paths_are_aliases():
 
     assert GENERATORS is generators.GENERATORS and get_generator is generators.get_generator
     assert maze2d is generators.maze2d
+
+
+def test_the_benchmarks_share_common_and_never_import_each_other():
+    bench = ROOT.parent / "benchmarks"
+    for path in sorted(bench.glob("*.py")):
+        if path.name == "run.py":  # the driver: it runs every bench_* module
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                name = node.module or ""
+                names = [name] + [f"{name}.{a.name}" for a in node.names]
+                assert not any(n.split(".")[-1].startswith("bench_") for n in names), \
+                    f"{path.name} imports {name or '.'}{[a.name for a in node.names]}: shared parts go in common.py"

@@ -20,7 +20,7 @@ from __future__ import annotations
 import dataclasses
 import re
 import typing
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 
 __all__ = ["LPTConfig", "apply_overrides", "parse_value", "parse_overrides",
            # re-exported from torchrl_lpt.presets (their old home), on first use
@@ -123,7 +123,6 @@ class LPTConfig:
     max_episode_steps: int | None = None
     # bookkeeping
     name: str = "custom"
-    notes: str = field(default="", compare=False)
 
     def __post_init__(self):
         self.validate()

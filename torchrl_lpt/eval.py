@@ -31,7 +31,7 @@ from torchrl.envs.gym_like import BaseInfoDictReader
 
 from .data.references import normalized_score
 
-__all__ = ["EvalResult", "evaluate", "mean_std", "bootstrap_ci", "aggregate_seeds", "keep_num_threads"]
+__all__ = ["EvalResult", "evaluate", "episode_success", "mean_std", "bootstrap_ci", "aggregate_seeds", "keep_num_threads"]
 
 
 @contextlib.contextmanager
@@ -146,7 +146,7 @@ def _batched_env(env_factory: Callable, n_envs: int, parallel: bool, policy, suc
     return env
 
 
-def _success(rollout: TensorDictBase, valid: torch.Tensor, success_from: str | None) -> torch.Tensor | None:
+def episode_success(rollout: TensorDictBase, valid: torch.Tensor, success_from: str | None) -> torch.Tensor | None:
     """Whether each env reached its goal during its first episode: ``[n_envs]`` bool, or None."""
     if success_from is None:
         return None
@@ -232,7 +232,7 @@ def evaluate(
             reward = roll.get(("next", "reward")).reshape(n_envs, -1)
             returns.append((reward * valid).sum(-1))
             lengths.append(valid.sum(-1))
-            s = _success(roll, valid, success_from)
+            s = episode_success(roll, valid, success_from)
             if s is not None:
                 successes.append(s)
             if keep_rollouts:

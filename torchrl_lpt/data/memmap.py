@@ -36,9 +36,9 @@ from torchrl.data import LazyMemmapStorage
 from . import minari_io
 from .references import lpt_return_scale
 from .sources import Episode, iter_minari_episodes
-from .trajectories import _MIN_STD, TrajectoryDataset, _check_episode, _pad
+from .trajectories import MIN_STD, TrajectoryDataset, check_episode, pad_episodes
 
-__all__ = ["save_memmap", "write_memmap", "load_memmap", "minari_to_memmap"]
+__all__ = ["save_memmap", "write_memmap", "load_memmap", "minari_to_memmap", "json_value"]
 
 FORMAT_VERSION = 1
 _ROWS, _INFO = "trajectories", "dataset.json"
@@ -56,12 +56,12 @@ def _begin(path) -> tuple[Path, Path]:
 
 
 def _finish(tmp: Path, path: Path, info: dict) -> Path:
-    (tmp / _INFO).write_text(json.dumps({"version": FORMAT_VERSION, **info}, indent=1, default=_plain))
+    (tmp / _INFO).write_text(json.dumps({"version": FORMAT_VERSION, **info}, indent=1, default=json_value))
     tmp.rename(path)
     return path
 
 
-def _plain(x):
+def json_value(x):
     """JSON for what metadata may hold beyond JSON's types (numpy scalars and arrays, sets)."""
     if isinstance(x, (set, frozenset)):
         return sorted(x, key=str)
@@ -111,7 +111,7 @@ def write_memmap(path, episodes: Callable[[], Iterable[Episode]] | Sequence[Epis
     count, mean, m2 = 0, None, None
     for ep in read():
         first = ep if first is None else first
-        _check_episode(ep, first, f"{source}: trajectory {n}")
+        check_episode(ep, first, f"{source}: trajectory {n}")
         n, horizon = n + 1, max(horizon, len(ep.reward))
         all_terminated &= ep.terminated is not None
         all_final &= ep.final_observation is not None
@@ -132,7 +132,7 @@ def write_memmap(path, episodes: Callable[[], Iterable[Episode]] | Sequence[Epis
         minari_io.refuse_all_zero(source, [np.zeros(1)])
     std = np.sqrt(m2 / count)
     obs_loc = torch.from_numpy(mean).float()
-    obs_scale = torch.where(torch.from_numpy(std) < _MIN_STD, torch.ones(len(std), dtype=torch.float64),
+    obs_scale = torch.where(torch.from_numpy(std) < MIN_STD, torch.ones(len(std), dtype=torch.float64),
                             torch.from_numpy(std)).float()
     metadata = {**(metadata or {}), "source": source}
     if return_scale is None:
@@ -145,7 +145,7 @@ def write_memmap(path, episodes: Callable[[], Iterable[Episode]] | Sequence[Epis
     start, buffer = 0, []
 
     def flush():
-        rows = _pad(buffer, horizon).exclude(*drop)
+        rows = pad_episodes(buffer, horizon).exclude(*drop)
         rows["traj_index"] = torch.arange(start, start + len(buffer))
         storage.set(rows["traj_index"], rows)
 

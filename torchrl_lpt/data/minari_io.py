@@ -169,8 +169,10 @@ def _leaves(x) -> list:
     return [leaf for v in x.values() for leaf in _leaves(v)] if isinstance(x, Mapping) else [x]
 
 
-def _check_episode(i: int, ep: Mapping) -> int:
-    """Validate one episode buffer, return its length ``T``."""
+def _check_buffer(i: int, ep: Mapping) -> int:
+    """Validate one episode buffer of the writer (Minari layout: observations ``[T+1]``, the rest ``[T]``,
+    a done flag at the end), return its length ``T``. :func:`~torchrl_lpt.data.trajectories.check_episode`
+    checks the read side (an :class:`Episode`)."""
     missing = [k for k in ("observations", "actions", "rewards", "terminations", "truncations") if k not in ep]
     if missing:
         raise KeyError(f"episode {i}: missing {missing}")
@@ -262,7 +264,7 @@ def write_minari_dataset(
     if not episodes:
         raise ValueError(f"no episodes to write for {dataset_id!r}")
     for i, ep in enumerate(episodes):
-        _check_episode(i, ep)
+        _check_buffer(i, ep)
     refuse_all_zero(f"episodes for {dataset_id!r}",
                     [a for ep in episodes for a in _leaves(ep["observations"]) + _leaves(ep["actions"])])
 

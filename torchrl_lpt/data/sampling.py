@@ -1,6 +1,7 @@
 """Replay-buffer parts for whole-trajectory buffers: length-proportional sampling, cropping."""
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -12,6 +13,7 @@ __all__ = ["STEP_KEYS", "LengthProportionalSampler", "CropToLongest"]
 
 # Keys with a time dimension (dim 1) in a trajectory batch (docs/contracts.md).
 STEP_KEYS = ("observation", "action", "action_mask", "reward", "mask")
+_WEIGHTS_FILE = "length_proportional_weights.pt"
 
 
 class LengthProportionalSampler(Sampler):
@@ -43,16 +45,23 @@ class LengthProportionalSampler(Sampler):
         pass
 
     def dumps(self, path):
-        ...
+        """Write the weights under ``path`` (a folder): ``rb.dumps`` saves the sampler with the storage."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        torch.save(self.state_dict(), path / _WEIGHTS_FILE)
 
     def loads(self, path):
-        ...
+        """Read the weights :meth:`dumps` wrote (``rb.loads``); ``FileNotFoundError`` naming the file if absent."""
+        file = Path(path) / _WEIGHTS_FILE
+        if not file.is_file():
+            raise FileNotFoundError(f"{file} not found: not a folder written by LengthProportionalSampler.dumps")
+        self.load_state_dict(torch.load(file, weights_only=True))
 
     def state_dict(self) -> dict[str, Any]:
         return {"weights": self.weights}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self.weights = state_dict["weights"]
+        self.weights = torch.as_tensor(state_dict["weights"], dtype=torch.float64)
 
 
 class CropToLongest(Transform):

@@ -15,10 +15,10 @@ from .references import d4rl_reference_scores, lpt_return_scale
 from .sampling import CropToLongest, LengthProportionalSampler
 from .sources import Episode, episodes_from_hdf5, episodes_from_minari, episodes_from_ted
 
-__all__ = ["TrajectoryDataset"]
+__all__ = ["TrajectoryDataset", "MIN_STD", "check_episode", "pad_episodes"]  # the last three: shared with data.memmap
 
 # A feature whose std is below this is constant in the data: it is centred, not scaled.
-_MIN_STD = 1e-6
+MIN_STD = 1e-6
 
 
 class TrajectoryDataset:
@@ -70,7 +70,7 @@ class TrajectoryDataset:
             obs = data["observation"][data["mask"]].double()
             std = obs.std(0, unbiased=False)
             self.obs_loc = obs.mean(0).float()
-            self.obs_scale = torch.where(std < _MIN_STD, torch.ones_like(std), std).float()
+            self.obs_scale = torch.where(std < MIN_STD, torch.ones_like(std), std).float()
 
     # ----------------------------------------------------------------- properties
     def __len__(self) -> int:
@@ -150,12 +150,12 @@ class TrajectoryDataset:
         if not len(episodes):
             raise ValueError(f"{source}: no trajectories (empty dataset)")
         for i, ep in enumerate(episodes):
-            _check_episode(ep, episodes[0], f"{source}: trajectory {i}")
+            check_episode(ep, episodes[0], f"{source}: trajectory {i}")
         minari_io.refuse_all_zero(source, [a for ep in episodes for a in (ep.observation, ep.action)])
         metadata = {**(metadata or {}), "source": source}
         if return_scale is None:
             return_scale = metadata.get("return_scale") or lpt_return_scale(source) or 1.0
-        return cls(_pad(episodes), n_actions=n_actions, return_loc=return_loc, return_scale=return_scale,
+        return cls(pad_episodes(episodes), n_actions=n_actions, return_loc=return_loc, return_scale=return_scale,
                    metadata=metadata)
 
     @classmethod
@@ -396,7 +396,7 @@ class TrajectoryDataset:
         return parts[0], parts[1]
 
 
-def _check_episode(ep: Episode, first: Episode, where: str) -> None:
+def check_episode(ep: Episode, first: Episode, where: str) -> None:
     """Equal lengths within the episode, finite values, equal feature shapes across episodes."""
     fields = [f for f in Episode.STEP_FIELDS if getattr(ep, f) is not None]
     lengths = {f: len(getattr(ep, f)) for f in fields}
@@ -420,7 +420,7 @@ def _check_episode(ep: Episode, first: Episode, where: str) -> None:
                          f"expected the observation's {ep.observation.shape[1:]}")
 
 
-def _pad(episodes: Sequence[Episode], horizon: int | None = None) -> TensorDict:
+def pad_episodes(episodes: Sequence[Episode], horizon: int | None = None) -> TensorDict:
     """Right-pad episodes into the ``[n_traj, H_max]`` tensordict of the contract (``H_max``: ``horizon``
     or the longest of them)."""
     n = len(episodes)

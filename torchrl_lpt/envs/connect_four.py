@@ -39,6 +39,7 @@ from torchrl_lpt.envs.connect_four_solver import (
     TOP_MASKS,
     WIDTH,
     ConnectFourSolver,
+    has_four_each,
 )
 
 N_ACTIONS = WIDTH
@@ -47,7 +48,6 @@ OBS_DIM = 2 * HEIGHT * WIDTH  # 84
 DEVIATION_PROB = 0.2  # ESPER: chance of a random column when the best one is the rightmost
 DEVIATION_COLUMN = WIDTH - 1
 
-_SHIFTS = (1, HEIGHT + 1, HEIGHT, HEIGHT + 2)  # vertical, horizontal, the two diagonals
 # bit of the cell at (row from the top, column): column * 7 + (5 - row)
 _BIT_INDEX = np.array([[c * (HEIGHT + 1) + (HEIGHT - 1 - r) for c in range(WIDTH)] for r in range(HEIGHT)],
                       dtype=np.uint64)
@@ -57,16 +57,6 @@ _BIT_INDEX = np.array([[c * (HEIGHT + 1) + (HEIGHT - 1 - r) for c in range(WIDTH
 def legal_columns(mask: np.ndarray) -> np.ndarray:
     """bool [N, 7]: columns that are not full, for uint64 ``mask`` [N]."""
     return (mask[:, None] & TOP_MASKS[None, :]) == 0
-
-
-def has_four(stones: np.ndarray) -> np.ndarray:
-    """bool [N]: whether uint64 ``stones`` [N] contain four in a row in any direction."""
-    out = np.zeros(stones.shape, dtype=bool)
-    for s in _SHIFTS:
-        s = np.uint64(s)
-        m = stones & (stones >> s)
-        out |= (m & (m >> (np.uint64(2) * s))) != 0
-    return out
 
 
 def drop(stones: np.ndarray, mask: np.ndarray, columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -107,18 +97,6 @@ def decode_observation(observation: np.ndarray | torch.Tensor) -> tuple[np.ndarr
 def stone_count(bitboards: np.ndarray) -> np.ndarray:
     """int64 [N]: number of set bits of uint64 [N] bitboards."""
     return np.bitwise_count(bitboards).astype(np.int64)
-
-
-def render(agent: int, mask: int) -> str:
-    """Text board: ``X`` agent, ``O`` opponent, top row first."""
-    rows = []
-    for r in range(HEIGHT):
-        cells = []
-        for c in range(WIDTH):
-            bit = 1 << int(_BIT_INDEX[r, c])
-            cells.append("X" if agent & bit else "O" if mask & bit else ".")
-        rows.append(" ".join(cells))
-    return "\n".join(rows + ["0 1 2 3 4 5 6"])
 
 
 # --------------------------------------------------------------------------- the opponent
@@ -246,7 +224,7 @@ class ConnectFourGame:
         agent, mask = self.agent[idx], self.mask[idx]
         played[idx] = remap_illegal(columns[idx], legal_columns(mask))
         agent, mask = drop(agent, mask, played[idx])
-        won = has_four(agent)
+        won = has_four_each(agent)
         over = won | (stone_count(mask) == N_CELLS)
         todo = np.flatnonzero(~over)  # positions in idx where the opponent replies
         if len(todo):
@@ -254,7 +232,7 @@ class ConnectFourGame:
             cols = np.asarray(self.opponent(opp, mask[todo]), dtype=np.int64)
             opp, mask[todo] = drop(opp, mask[todo], cols)
             opp_col[idx[todo]] = cols
-            lost = has_four(opp)
+            lost = has_four_each(opp)
             reward[idx[todo[lost]]] = -1.0
             over[todo] = lost | (stone_count(mask[todo]) == N_CELLS)
         reward[idx[won]] = 1.0

@@ -126,6 +126,15 @@ def has_four(stones):
     return False
 
 
+@numba.njit(cache=True)
+def has_four_each(stones):
+    """bool [N]: :func:`has_four` of each uint64 bitboard of ``stones`` [N] (the env's batch of boards)."""
+    out = np.zeros(stones.shape[0], dtype=np.bool_)
+    for i in range(stones.shape[0]):
+        out[i] = has_four(stones[i])
+    return out
+
+
 @numba.njit(cache=True, inline="always")
 def _non_losing_moves(cur, mask):
     """Playable cells that neither let the opponent win at once nor ignore its threat."""

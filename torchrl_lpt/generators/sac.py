@@ -317,13 +317,13 @@ _KEEP_KEYS = ["observation", "action", ("next", "observation"), ("next", "reward
 def _buffer_state(rb) -> dict:
     """The filled rows of the replay buffer and its writer's cursor (not the empty tail)."""
     n = len(rb)
-    return {"data": rb.storage[:n].clone() if n else None, "writer": rb._writer.state_dict()}
+    return {"data": rb.storage[:n].clone() if n else None, "writer": rb.writer.state_dict()}
 
 
 def _load_buffer_state(rb, state: dict) -> None:
     if state["data"] is not None:
         rb.extend(state["data"])
-    rb._writer.load_state_dict(state["writer"])
+    rb.writer.load_state_dict(state["writer"])
 
 
 class _StopRequest:

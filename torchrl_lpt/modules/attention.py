@@ -49,15 +49,9 @@ __all__ = [
     "flex_window_attention",
     "sliding_window_attention",
     "sliding_window_mask",
-    "token_steps",
     "window_attention_padded",
     "pad_to_blocks",
 ]
-
-
-def token_steps(num_tokens: int, device=None) -> torch.Tensor:
-    """Step index of each interleaved token: ``[0, 0, 1, 1, 2, 2, ...]``."""
-    return torch.arange(num_tokens, device=device) // 2
 
 
 def sliding_window_mask(num_tokens: int, window: int, device=None) -> torch.Tensor:

@@ -127,7 +127,7 @@ class TrajectoryKVCache:
             )  # (N, nh, Lq, hd)
             x = x + attn.drop(attn.proj(y.transpose(1, 2).reshape(x.shape)))
             x = block.condition(x, None, latent_kv[:, layer])
-        return g._action_output(x[:, 0]), kv[:, :, :, 2:]
+        return g.action_output(x[:, 0]), kv[:, :, :, 2:]
 
 
 def _heads(x: torch.Tensor, n_heads: int) -> torch.Tensor:  # (N, L, h) -> (N, nh, L, hd)

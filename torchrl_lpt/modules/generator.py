@@ -258,7 +258,9 @@ class TrajectoryGenerator(nn.Module):
             raise ValueError(f"z must end in latent_shape {self.latent_shape}, got {tuple(z.shape)}")
         return self.embed_latent(z) + self.latent_pos
 
-    def _action_output(self, h: torch.Tensor) -> torch.Tensor:
+    def action_output(self, h: torch.Tensor) -> torch.Tensor:
+        """The action head: hidden states ``[..., hidden]`` of state tokens -> predictions ``[..., action_dim]``
+        (squashed into the action bounds when the generator has them). The KV-cache step shares it."""
         out = self.head(self.ln_out(h))
         if self.squash:
             out = self.action_low + (self.action_high - self.action_low) * (torch.tanh(out) + 1) / 2
@@ -290,7 +292,7 @@ class TrajectoryGenerator(nn.Module):
         self._check(observation, action)
         x = self._embed(observation, action, timestep)
         token_valid = None if valid is None else valid.repeat_interleave(2, dim=1)  # (B, 2T)
-        return self._action_output(self._trunk(x, self.embed_z(z), token_valid))
+        return self.action_output(self._trunk(x, self.embed_z(z), token_valid))
 
     def _embed(self, observation, action, timestep=None) -> torch.Tensor:
         """Interleaved token embeddings ``(B, 2T, h)``: ``s_1, a_1, s_2, ...``."""
@@ -338,7 +340,7 @@ class TrajectoryGenerator(nn.Module):
         def log_prob(z: torch.Tensor) -> torch.Tensor:
             if prefix is None:
                 return self.log_prob(observation, action, z, mask, action_mask)
-            pred = self._action_output(self._trunk(prefix, self.embed_z(z), first_attended=True))
+            pred = self.action_output(self._trunk(prefix, self.embed_z(z), first_attended=True))
             return self.step_log_prob(pred, action, mask, action_mask).sum(-1)
 
         return log_prob

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-__all__ = ["UNetPrior", "MLPPrior", "make_prior"]
+__all__ = ["UNetPrior", "MLPPrior", "make_prior", "mish"]
 
 
 class _Mish(torch.autograd.Function):
@@ -59,7 +59,9 @@ class _Mish(torch.autograd.Function):
         return grad * dmish
 
 
-def _mish(x: torch.Tensor) -> torch.Tensor:
+def mish(x: torch.Tensor) -> torch.Tensor:
+    """``x * tanh(softplus(x))``, equal to ``F.mish`` (values and gradients), any shape; its backward
+    keeps one tensor instead of aten's recompute (the UNet prior's activations)."""
     return _Mish.apply(x)
 
 
@@ -73,8 +75,8 @@ class _ResBlock1d(nn.Module):
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
     def forward(self, x):
-        h = _mish(self.norm1(self.conv1(x)))
-        h = _mish(self.norm2(self.conv2(h)))
+        h = mish(self.norm1(self.conv1(x)))
+        h = mish(self.norm2(self.conv2(h)))
         return h + self.skip(x)
 
 
