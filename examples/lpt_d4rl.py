@@ -15,11 +15,12 @@ and ``dt.key=value`` / ``bc.`` / ``cql.`` / ``iql.`` for the baselines' configs 
 
 Steps, top to bottom: (1) parse the run config, (2) get the data (generate a
 maze on first use, or read a local Minari dataset), (3) pick the preset and the
-planning target, (4) per seed: train with periodic evaluation and checkpoints,
-then evaluate LPT (w=1), LPT-EI (w=guidance_weight_ei) and optionally DT, (5)
+planning target, (4) per seed: Algorithm 1's loop (Langevin posterior, MLE step, chain write-back;
+:class:`~torchrl_lpt.train.TrainingRun` does resume, Ctrl-C, logging, evaluation and checkpoints
+around it), then evaluate LPT (w=1), LPT-EI (w=guidance_weight_ei) and optionally DT, (5)
 write the score table (Markdown + JSON) and the figures.
 
-Under ``torchrun`` every rank trains its shard of the trajectories (``train`` is
+Under ``torchrun`` every rank trains its shard of the trajectories (``TrainingRun`` is
 data-parallel, :mod:`torchrl_lpt.distributed`); rank 0 alone prepares the run folder and the
 data (the others wait, then read it), evaluates, writes the table and the figures.
 
@@ -56,7 +57,7 @@ from torchrl_lpt.factory import best_chain, make_actor, resolve_target
 from torchrl_lpt.generators import GENERATORS, get_generator
 from torchrl_lpt.langevin import check_plan_target
 from torchrl_lpt.presets import fit_horizon, get_preset, preset_for
-from torchrl_lpt.train import train
+from torchrl_lpt.train import TrainingRun
 
 # CPU-sized overrides of a preset (--profile small): narrower, 16-d latent tokens, small batches,
 # fewer Langevin steps for chains started from noise. The paper's sizes need a GPU.
@@ -264,11 +265,20 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         return metrics | {f"diag/{k}": v for k, v in d.to_dict().items() if k != "n_traj"}
 
     t0 = time.perf_counter()
-    result = train(dataset, cfg, steps=args.steps, seed=seed, checkpoint=ckpt, resume=args.resume,
-                   checkpoint_every=max(1, (args.steps or cfg.train_steps) // 10),
-                   eval_fn=periodic_eval if args.eval_every else None, eval_every=args.eval_every,
-                   logger=make_logger(args.logger, out, f"seed{seed}") if main_rank else None, progress=True,
-                   device=args.device, bf16=args.bf16)
+    # Algorithm 1. TrainingRun builds the model, optimizer and replay buffer (with a chain per trajectory),
+    # resumes a checkpoint, and around each step logs, evaluates (periodic_eval) and checkpoints; Ctrl-C
+    # stops after a whole step, saved. Under torchrun each rank samples its shard and mle_step all-reduces.
+    run = TrainingRun(dataset, cfg, steps=args.steps, seed=seed, checkpoint=ckpt, resume=args.resume,
+                      checkpoint_every=max(1, (args.steps or cfg.train_steps) // 10),
+                      eval_fn=periodic_eval if args.eval_every else None, eval_every=args.eval_every,
+                      logger=make_logger(args.logger, out, f"seed{seed}") if main_rank else None, progress=True,
+                      device=args.device, bf16=args.bf16)
+    for _ in run:
+        sample = run.replay_buffer.sample()  # whole trajectories tau, their return y and stored chain z0
+        loss_out = run.posterior(sample)  # Langevin posterior z0 ~ p(z0 | tau, y), N steps, inside LPTLoss
+        run.mle_step(loss_out, sample)  # MLE gradient step on alpha, beta, gamma at the sampled (detached) z0
+        run.write_back_chains(sample, loss_out)  # persistent chains: where each trajectory's next visit starts
+    result = run.finish()  # the last evaluation and checkpoint -> TrainResult (model, chains, history)
     train_time = time.perf_counter() - t0
     if not main_rank:
         return None

@@ -133,3 +133,29 @@ def test_kill_9_during_a_checkpoint_write_leaves_the_previous_one(tmp_path):
     result = train(toy(), CFG, steps=4, checkpoint=ckpt, resume=True, progress=False)
     assert result.step == 4 and read_checkpoint(ckpt)["step"] == 4
     assert not (tmp_path / "checkpoint.pt.tmp").exists()  # the next save replaced the stale one
+
+
+# ------------------------------------------------------------------ the loop written out (examples/lpt_d4rl.py)
+def test_a_loop_written_over_training_run_is_train(tmp_path):
+    from torchrl_lpt.train import TrainingRun
+
+    ds = toy()
+    ref = train(ds, CFG, steps=3, seed=1, checkpoint=tmp_path / "a.pt", log_every=1, progress=False)
+    run = TrainingRun(ds, CFG, steps=3, seed=1, checkpoint=tmp_path / "b.pt", log_every=1, progress=False)
+    seen = []
+    for step in run:
+        seen.append(step)
+        sample = run.replay_buffer.sample()
+        out = run.posterior(sample)
+        metrics = run.mle_step(out, sample)
+        run.write_back_chains(sample, out)
+        assert np.isfinite(metrics["loss_action"]) and metrics["lr"] >= 0
+    result = run.finish()
+    assert seen == [0, 1, 2] and result.step == 3
+    for (name, a), b in zip(ref.loss.state_dict().items(), result.loss.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert torch.equal(ref.chains()["z0_chain"], result.chains()["z0_chain"])
+    assert [h["step"] for h in result.history] == [1, 2, 3]
+    assert read_checkpoint(tmp_path / "b.pt")["step"] == 3
+    resumed = TrainingRun(ds, CFG, steps=5, seed=1, checkpoint=tmp_path / "b.pt", resume=True, progress=False)
+    assert resumed.start == 3 and resumed.total == 5

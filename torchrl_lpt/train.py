@@ -1,6 +1,8 @@
 """Training LPT on a :class:`~torchrl_lpt.data.TrajectoryDataset` (Algorithm 1), with checkpoints.
 
-* :func:`train` -- AdamW, linear warm-up (then linear decay, as the official HF
+* :class:`TrainingRun` -- Algorithm 1's loop in parts a script calls (``posterior``, ``mle_step``,
+  ``write_back_chains``), with resume, Ctrl-C, logging, evaluation and checkpoints around the steps.
+* :func:`train` -- that loop, in one call: AdamW, linear warm-up (then linear decay, as the official HF
   Trainer), global gradient-norm clipping (0.25, the official ``max_grad_norm``),
   persistent chains written back into the replay buffer, a periodic evaluation
   callback, atomic checkpoints and ``resume``.
@@ -29,7 +31,7 @@ from typing import Callable
 import torch
 from torch import nn
 
-from .chains import chain_columns, set_chain_columns, write_back_chains
+from .chains import chain_columns, set_chain_columns
 from .checkpoint import (atomic_save, check_architecture, check_spec, load_checkpoint, read_checkpoint,  # noqa: F401
                          save_checkpoint)
 from .config import LPTConfig
@@ -40,6 +42,7 @@ from .objectives import LPTLoss
 
 __all__ = [
     "TrainResult",
+    "TrainingRun",
     "train",
     # re-exported from torchrl_lpt.factory and torchrl_lpt.checkpoint (their old home)
     "dataset_spec",
@@ -171,157 +174,247 @@ def train(
         ValueError: the dataset's returns are all equal (:meth:`~torchrl_lpt.data.TrajectoryDataset.check_trainable`),
             or the checkpoint to resume does not fit (another spec or architecture, truncated, foreign).
     """
-    from tqdm.auto import tqdm
+    run = TrainingRun(dataset, cfg, steps=steps, seed=seed, checkpoint=checkpoint, resume=resume,
+                      checkpoint_every=checkpoint_every, eval_fn=eval_fn, eval_every=eval_every, logger=logger,
+                      log_every=log_every, progress=progress, device=device, data_parallel=data_parallel, bf16=bf16)
+    for _ in run:  # from the checkpoint's step when resuming; Ctrl-C: stops after a whole step, saved
+        sample = run.replay_buffer.sample()
+        out = run.posterior(sample)  # Langevin on log p(z0 | tau, y), then the loss terms at the sampled z0
+        run.mle_step(out, sample)  # one gradient step on alpha, beta, gamma (all-reduced under data parallel)
+        run.write_back_chains(sample, out)  # the persistent chains: each trajectory's z0 for its next visit
+    return run.finish()
 
-    total = int(cfg.train_steps if steps is None else steps)
-    if total < 0:
-        raise ValueError(f"steps must be >= 0, got {total}")
-    dataset.check_trainable()
-    spec = dataset_spec(dataset)
-    ddp = setup_distributed(device) if data_parallel is not False else None
-    if data_parallel and ddp is None:
-        raise ValueError("data_parallel=True but this process is alone: launch it with torchrun --nproc_per_node N "
-                         "or initialise a torch.distributed process group of several ranks")
-    main = ddp is None or ddp.is_main
-    batch_size, sampler = cfg.batch_size, cfg.sampler
-    if ddp is not None:  # everything checked before any work, on every rank
-        batch_size = ddp.local_batch_size(cfg.batch_size)
-        sampler = ddp.sampler(dataset, cfg.sampler)
-        device = ddp.device(device)
-        logger = logger if main else None
-        progress = progress and main
-    torch.manual_seed(seed)
-    loss = build_loss(spec, cfg).to(device or "cpu")
-    if ddp is not None:
-        ddp.broadcast_module(loss)
-        ddp.seed(seed)
-    rb = dataset.replay_buffer(batch_size, sampler=sampler, latent_shape=cfg.latent_shape)
-    optimizer = make_optimizer(loss, cfg)
-    scheduler = make_scheduler(optimizer, cfg, total)
-    start, history = 0, []
-    ckpt_path = Path(checkpoint) if checkpoint is not None else None
-    state = None
-    if resume and ckpt_path is not None:
+
+class TrainingRun:
+    """Algorithm 1's loop, in parts a script can call (``examples/lpt_d4rl.py`` does; :func:`train` too)::
+
+        run = TrainingRun(dataset, cfg, steps=..., checkpoint=..., resume=True)
+        for step in run:                            # resume, Ctrl-C, logging, evaluation, checkpoints
+            sample = run.replay_buffer.sample()
+            out = run.posterior(sample)             # Langevin posterior z0 ~ p(z0 | tau, y) + loss terms
+            run.mle_step(out, sample)               # MLE step on alpha, beta, gamma
+            run.write_back_chains(sample, out)      # persistent chains
+        result = run.finish()                       # final evaluation and checkpoint -> TrainResult
+
+    Building it sets up everything before the first step: the model (:func:`~torchrl_lpt.factory.build_loss`),
+    AdamW and the schedule, the replay buffer with its chain columns, data parallelism when launched so
+    (:mod:`torchrl_lpt.distributed`) and the state of the checkpoint to resume. The arguments are those of
+    :func:`train`. Iterating yields the step numbers ``start, ..., total - 1``; after each step's body it
+    logs, evaluates and checkpoints on schedule, and stops after the step a Ctrl-C came in (the
+    checkpoint saved, then ``KeyboardInterrupt``).
+
+    Attributes:
+        loss: the :class:`~torchrl_lpt.LPTLoss` (it owns prior, generator and return head), on ``device``.
+        replay_buffer: the trajectories (this rank's shard under data parallelism) with their chains.
+        optimizer, scheduler: AdamW and its LR schedule.
+        start, total: the first step to take (a resumed checkpoint's) and the number of steps in all.
+        history: the logged and evaluated metrics so far (one dict per step that has any).
+    """
+
+    def __init__(self, dataset, cfg: LPTConfig, *, steps=None, seed=0, checkpoint=None, resume=False,
+                 checkpoint_every=None, eval_fn=None, eval_every=None, logger=None, log_every=50, progress=True,
+                 device=None, data_parallel=None, bf16=False):
+        total = int(cfg.train_steps if steps is None else steps)
+        if total < 0:
+            raise ValueError(f"steps must be >= 0, got {total}")
+        dataset.check_trainable()
+        spec = dataset_spec(dataset)
+        ddp = setup_distributed(device) if data_parallel is not False else None
+        if data_parallel and ddp is None:
+            raise ValueError("data_parallel=True but this process is alone: launch it with torchrun --nproc_per_node N "
+                             "or initialise a torch.distributed process group of several ranks")
+        main = ddp is None or ddp.is_main
+        batch_size, sampler = cfg.batch_size, cfg.sampler
+        if ddp is not None:  # everything checked before any work, on every rank
+            batch_size = ddp.local_batch_size(cfg.batch_size)
+            sampler = ddp.sampler(dataset, cfg.sampler)
+            device = ddp.device(device)
+            logger = logger if main else None
+            progress = progress and main
+        torch.manual_seed(seed)
+        loss = build_loss(spec, cfg).to(device or "cpu")
+        if ddp is not None:
+            ddp.broadcast_module(loss)
+            ddp.seed(seed)
+        self.cfg, self.spec, self.ddp, self.main, self.device, self.bf16 = cfg, spec, ddp, main, device, bf16
+        self.loss, self.total, self.seed = loss, total, seed
+        self.replay_buffer = dataset.replay_buffer(batch_size, sampler=sampler, latent_shape=cfg.latent_shape)
+        self.optimizer = make_optimizer(loss, cfg)
+        self.scheduler = make_scheduler(self.optimizer, cfg, total)
+        self.checkpoint = Path(checkpoint) if checkpoint is not None else None
+        self.checkpoint_every, self.eval_fn, self.eval_every = checkpoint_every, eval_fn, eval_every
+        self.logger, self.log_every, self.progress = logger, log_every, progress
+        self.start, self.history = 0, []
+        self._running, self._n_running, self._last_eval, self._done = {}, 0, None, 0
+        self._metrics, self._interrupted, self._t0 = {}, False, None
+        if resume and self.checkpoint is not None:
+            self._resume()
+        self._done = self.start
+
+    def _resume(self) -> None:
+        ckpt_path, ddp, cfg = self.checkpoint, self.ddp, self.cfg
+
         def read():
             return read_checkpoint(ckpt_path, resume=True) if ckpt_path.is_file() else None
 
         # rank 0 reads the file (other nodes need not see it) and hands it, or its error, to all
         state = read() if ddp is None else ddp.broadcast_from_main(read)
-    if state is not None:
-        check_spec(state["spec"], spec, where=f"checkpoint {ckpt_path}")
+        if state is None:
+            return
+        check_spec(state["spec"], self.spec, where=f"checkpoint {ckpt_path}")
         check_architecture(state.get("config", {}), cfg, where=f"checkpoint {ckpt_path}")
-        loss.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        set_chain_columns(rb, state["chains"])  # every rank: all rows (it samples its own)
-        start = int(state["step"])  # the LR schedule now spans `steps` (it may differ from the first run's)
-        history = list(state.get("extra", {}).get("history", []))
+        self.loss.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        set_chain_columns(self.replay_buffer, state["chains"])  # every rank: all rows (it samples its own)
+        self.start = start = int(state["step"])  # the LR schedule now spans `steps` (it may differ from the first run's)
+        self.history = list(state.get("extra", {}).get("history", []))
         rng_ranks = state.get("extra", {}).get("rng_ranks")
         if ddp is None or (rng_ranks is not None and len(rng_ranks) == ddp.world_size):
             torch.set_rng_state(state["rng"] if ddp is None else rng_ranks[ddp.rank])
         else:  # another number of ranks than the run saved: fresh streams, continued from the step
-            torch.manual_seed(seed + start)
-            ddp.seed(seed + start)
-        if progress:
+            torch.manual_seed(self.seed + start)
+            ddp.seed(self.seed + start)
+        if self.progress:
             print(f"resumed from {ckpt_path} at step {start}")
 
-    def chains():
-        """The chain columns with every rank's rows (on rank 0; ``None`` on the others). Collective."""
-        return chain_columns(rb) if ddp is None else ddp.gather_chains(chain_columns(rb))
+    # -- the three parts of a step ---------------------------------------------------------------
+    def posterior(self, sample):
+        """``self.loss(sample)`` on the training device (bf16 autocast if asked): Langevin on
+        ``log p(z0 | tau, y)`` from each trajectory's chain, then ``loss_action`` / ``loss_return`` at the
+        sampled ``z0`` (detached). Returns the loss's output tensordict."""
+        with torch.autocast(torch.device(self.device or "cpu").type, dtype=torch.bfloat16, enabled=self.bf16):
+            return self.loss(sample if self.device is None else sample.to(self.device))
 
-    def save(step):
-        if ckpt_path is None:
-            return
-        columns, extra = chains(), {"history": history}
-        if ddp is not None:  # collective: every rank takes part, rank 0 writes
-            extra.update(rng_ranks=ddp.gather_rng(), world_size=ddp.world_size)
-            if not main:
-                return
-        save_checkpoint(ckpt_path, loss=loss, optimizer=optimizer, scheduler=scheduler, step=step,
-                        chains=columns, spec=spec, cfg=cfg, extra=extra)
+    def mle_step(self, out, sample) -> dict:
+        """One AdamW step on ``loss_action + loss_return`` (gradients all-reduced under data parallelism),
+        clipped to ``cfg.grad_clip``, and the schedule's step. Returns the step's metrics.
 
-    def evaluate(step):
-        columns = chains()  # collective under data parallelism: all ranks are at this step
-        if not main:
-            return {}
-        loss.eval().cpu()
-        try:
-            metrics = dict(eval_fn(step, loss, columns) or {})
-        finally:
-            loss.train().to(device or "cpu")  # in place: the optimizer keeps its parameters
-        history.append({"step": step, **metrics})
-        _log(logger, metrics, step)
+        Raises:
+            FloatingPointError: a non-finite loss (on any rank).
+        """
+        loss, ddp, cfg, step = self.loss, self.ddp, self.cfg, self._done
+        objective = out["loss_action"] + out["loss_return"]
+        if ddp is not None:  # the ranks agree on the global batch, an interrupt, a non-finite loss
+            # a Ctrl-C counts from the step whose all-reduce saw it, on every rank at once
+            objective, self._interrupted, ddp_metrics = ddp.objective(loss, out, sample, self._stop.requested)
+            if ddp_metrics is None:
+                raise FloatingPointError(f"step {step}: non-finite loss on a rank; lower lr or "
+                                         "langevin_step_size")
+        if not torch.isfinite(objective):
+            raise FloatingPointError(f"step {step}: non-finite loss (loss_action={out['loss_action'].item()}, "
+                                     f"loss_return={out['loss_return'].item()}); lower lr or langevin_step_size")
+        self.optimizer.zero_grad(set_to_none=True)
+        objective.backward()
+        if ddp is not None:
+            ddp.all_reduce_gradients(loss.parameters())
+        grad_norm = nn.utils.clip_grad_norm_(loss.parameters(), cfg.grad_clip) if cfg.grad_clip else None
+        self.optimizer.step()
+        self.scheduler.step()
+        metrics = ddp_metrics if ddp is not None else {
+            k: out[k].item() for k in ("loss_action", "loss_return", "energy_before", "energy_after",
+                                       "return_error")}
+        metrics["lr"] = self.scheduler.get_last_lr()[0]
+        if grad_norm is not None:
+            metrics["grad_norm"] = float(grad_norm)
+        self._metrics = metrics
         return metrics
 
-    t0 = time.perf_counter()
-    loss.train()
-    bar = tqdm(range(start, total), initial=start, total=total, desc=f"LPT {cfg.name}", disable=not progress,
-               smoothing=0.05)
-    running, n_running, last_eval, done, interrupted = {}, 0, None, start, False
-    amp_device = torch.device(device or "cpu").type
-    with _StopOnInterrupt() as stop:
-        for step in bar:
-            sample = rb.sample()
-            with torch.autocast(amp_device, dtype=torch.bfloat16, enabled=bf16):
-                out = loss(sample if device is None else sample.to(device))
-            objective = out["loss_action"] + out["loss_return"]
-            if ddp is not None:  # the ranks agree on the global batch, an interrupt, a non-finite loss
-                # a Ctrl-C counts from the step whose all-reduce saw it, on every rank at once
-                objective, interrupted, ddp_metrics = ddp.objective(loss, out, sample, stop.requested)
-                if ddp_metrics is None:
-                    raise FloatingPointError(f"step {step}: non-finite loss on a rank; lower lr or "
-                                             "langevin_step_size")
-            if not torch.isfinite(objective):
-                raise FloatingPointError(f"step {step}: non-finite loss (loss_action={out['loss_action'].item()}, "
-                                         f"loss_return={out['loss_return'].item()}); lower lr or langevin_step_size")
-            optimizer.zero_grad(set_to_none=True)
-            objective.backward()
-            if ddp is not None:
-                ddp.all_reduce_gradients(loss.parameters())
-            grad_norm = nn.utils.clip_grad_norm_(loss.parameters(), cfg.grad_clip) if cfg.grad_clip else None
-            optimizer.step()
-            scheduler.step()
-            write_back_chains(rb, sample, out["z0"].cpu())
+    def write_back_chains(self, sample, out) -> None:
+        """Store the sampled ``z0`` into the replay buffer rows of ``sample`` (the loss's keys)."""
+        self.loss.write_back_chains(self.replay_buffer, sample, out.get(self.loss.tensor_keys.z0).cpu())
 
-            metrics = ddp_metrics if ddp is not None else {
-                k: out[k].item() for k in ("loss_action", "loss_return", "energy_before", "energy_after",
-                                           "return_error")}
-            metrics["lr"] = scheduler.get_last_lr()[0]
-            if grad_norm is not None:
-                metrics["grad_norm"] = float(grad_norm)
-            for k, v in metrics.items():
-                running[k] = running.get(k, 0.0) + v
-            n_running += 1
-            done = step + 1
-            if done % log_every == 0 or done == total:
-                avg = {f"train/{k}": v / n_running for k, v in running.items()}
-                running, n_running = {}, 0
-                _log(logger, avg, done)
-                history.append({"step": done, **avg})
-                bar.set_postfix(act=f"{avg['train/loss_action']:.3f}", ret=f"{avg['train/loss_return']:.3f}",
-                                rerr=f"{avg['train/return_error']:.2f}")
-            if eval_fn is not None and eval_every and done % eval_every == 0 and done != total:
-                metrics = evaluate(done)
-                last_eval = done
-                if main:
-                    bar.write(f"step {done}: " + ", ".join(f"{k}={v:.3g}" for k, v in metrics.items()
-                                                           if isinstance(v, (int, float))))
-            if checkpoint_every and done % checkpoint_every == 0 and done != total:
-                save(done)
-            if (stop.requested if ddp is None else interrupted):
-                break
-    bar.close()
-    if (stop.requested if ddp is None else interrupted):  # a whole step was taken: the checkpoint resumes there
-        save(done)
-        raise KeyboardInterrupt(f"training interrupted after step {done} of {total}"
-                                + (f"; checkpoint saved to {ckpt_path}" if ckpt_path else " (no checkpoint path)"))
-    if eval_fn is not None and last_eval != total:
-        evaluate(total)
-    save(total)
-    if ddp is not None:  # the returned buffer of rank 0 holds every rank's chains (TrainResult.chains)
-        columns = chains()
-        if main:
-            set_chain_columns(rb, columns)
-    loss.eval().cpu()
-    return TrainResult(loss=loss, replay_buffer=rb, cfg=cfg, spec=spec, step=total, history=history,
-                       checkpoint=ckpt_path, wall_time=time.perf_counter() - t0)
+    # -- around the steps: resume, Ctrl-C, logging, evaluation, checkpoints ------------------------
+    def chains(self) -> dict | None:
+        """The chain columns with every rank's rows (on rank 0; ``None`` on the others). Collective."""
+        columns = chain_columns(self.replay_buffer)
+        return columns if self.ddp is None else self.ddp.gather_chains(columns)
+
+    def save(self, step: int) -> None:
+        """Write the checkpoint at ``step`` (collective under data parallelism: rank 0 writes)."""
+        if self.checkpoint is None:
+            return
+        columns, extra = self.chains(), {"history": self.history}
+        if self.ddp is not None:  # collective: every rank takes part, rank 0 writes
+            extra.update(rng_ranks=self.ddp.gather_rng(), world_size=self.ddp.world_size)
+            if not self.main:
+                return
+        save_checkpoint(self.checkpoint, loss=self.loss, optimizer=self.optimizer, scheduler=self.scheduler,
+                        step=step, chains=columns, spec=self.spec, cfg=self.cfg, extra=extra)
+
+    def evaluate(self, step: int) -> dict:
+        """``eval_fn(step, loss, chains)`` on the CPU in eval mode (rank 0), logged; modules back in train mode."""
+        columns = self.chains()  # collective under data parallelism: all ranks are at this step
+        if not self.main:
+            return {}
+        self.loss.eval().cpu()
+        try:
+            metrics = dict(self.eval_fn(step, self.loss, columns) or {})
+        finally:
+            self.loss.train().to(self.device or "cpu")  # in place: the optimizer keeps its parameters
+        self.history.append({"step": step, **metrics})
+        _log(self.logger, metrics, step)
+        return metrics
+
+    def _after_step(self, bar) -> None:
+        for k, v in self._metrics.items():
+            self._running[k] = self._running.get(k, 0.0) + v
+        self._n_running += 1
+        done, total = self._done, self.total
+        if done % self.log_every == 0 or done == total:
+            avg = {f"train/{k}": v / self._n_running for k, v in self._running.items()}
+            self._running, self._n_running = {}, 0
+            _log(self.logger, avg, done)
+            self.history.append({"step": done, **avg})
+            bar.set_postfix(act=f"{avg['train/loss_action']:.3f}", ret=f"{avg['train/loss_return']:.3f}",
+                            rerr=f"{avg['train/return_error']:.2f}")
+        if self.eval_fn is not None and self.eval_every and done % self.eval_every == 0 and done != total:
+            metrics = self.evaluate(done)
+            self._last_eval = done
+            if self.main:
+                bar.write(f"step {done}: " + ", ".join(f"{k}={v:.3g}" for k, v in metrics.items()
+                                                       if isinstance(v, (int, float))))
+        if self.checkpoint_every and done % self.checkpoint_every == 0 and done != total:
+            self.save(done)
+
+    def _stopping(self) -> bool:
+        return self._stop.requested if self.ddp is None else self._interrupted
+
+    def __iter__(self):
+        from tqdm.auto import tqdm
+
+        self._t0 = time.perf_counter()
+        self.loss.train()
+        bar = tqdm(range(self.start, self.total), initial=self.start, total=self.total, desc=f"LPT {self.cfg.name}",
+                   disable=not self.progress, smoothing=0.05)
+        with _StopOnInterrupt() as self._stop:
+            for step in bar:
+                self._metrics = {}
+                yield step
+                self._done = step + 1
+                self._after_step(bar)
+                if self._stopping():
+                    break
+        bar.close()
+        if self._stopping():  # a whole step was taken: the checkpoint resumes there
+            self.save(self._done)
+            raise KeyboardInterrupt(f"training interrupted after step {self._done} of {self.total}"
+                                    + (f"; checkpoint saved to {self.checkpoint}" if self.checkpoint
+                                       else " (no checkpoint path)"))
+
+    def finish(self) -> TrainResult:
+        """After the last step: the final evaluation (unless the last step had one) and checkpoint; under
+        data parallelism rank 0's buffer gets every rank's chains. Returns the :class:`TrainResult`
+        (the model back on the CPU, in eval mode)."""
+        total = self.total
+        if self.eval_fn is not None and self._last_eval != total:
+            self.evaluate(total)
+        self.save(total)
+        if self.ddp is not None:  # the returned buffer of rank 0 holds every rank's chains (TrainResult.chains)
+            columns = self.chains()
+            if self.main:
+                set_chain_columns(self.replay_buffer, columns)
+        self.loss.eval().cpu()
+        wall = time.perf_counter() - self._t0 if self._t0 is not None else 0.0
+        return TrainResult(loss=self.loss, replay_buffer=self.replay_buffer, cfg=self.cfg, spec=self.spec,
+                           step=total, history=self.history, checkpoint=self.checkpoint, wall_time=wall)
