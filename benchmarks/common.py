@@ -88,8 +88,27 @@ def setup(threads: int, tune_malloc: bool = True) -> None:
             pass
 
 
+def lpt_config(cfg: ModelConfig):
+    """``cfg`` as the package's :class:`~torchrl_lpt.config.LPTConfig` and a dataset spec (no normalisation),
+    for :func:`torchrl_lpt.factory.make_lpt_modules`: the benchmarks build the model the library builds."""
+    import torch
+
+    from torchrl_lpt.config import LPTConfig
+
+    n_z, d_z = cfg.latent_shape
+    lpt = LPTConfig(n_layers=cfg.n_layers, n_heads=cfg.n_heads, hidden=cfg.hidden, context_length=cfg.context_length,
+                    latent_tokens=n_z, latent_dim=d_z, max_timestep=cfg.max_timestep, prior="unet",
+                    unet_dim=cfg.unet_dim, unet_dim_mults=tuple(cfg.unet_mults), action_bound=1.0,
+                    action_std=1.0, latent_init="gpt", langevin_steps=cfg.langevin_steps,
+                    langevin_steps_persistent=cfg.langevin_steps, plan_langevin_steps=cfg.plan_steps)
+    spec = {"obs_dim": cfg.obs_dim, "action_dim": cfg.action_dim, "discrete": False,
+            "obs_loc": torch.zeros(cfg.obs_dim), "obs_scale": torch.ones(cfg.obs_dim),
+            "return_loc": 0.0, "return_scale": 1.0}
+    return lpt, spec
+
+
 def build_model(cfg: ModelConfig, *, generator: str = "ours"):
-    """``(prior, generator TensorDictModule, return head)`` of ``cfg``.
+    """``(prior, generator TensorDictModule, return head)`` of ``cfg``, from the package's factory.
 
     ``generator``: ``"ours"`` (the package's blocked, cached model), ``"dense-sdpa"`` /
     ``"dense-explicit"`` (:class:`~benchmarks.reference.DenseReferenceGenerator` with the
@@ -98,23 +117,19 @@ def build_model(cfg: ModelConfig, *, generator: str = "ours"):
     import torch
     from tensordict.nn import TensorDictModule
 
-    from torchrl_lpt.modules import TrajectoryGenerator, make_prior, make_return_head
+    from torchrl_lpt.factory import make_lpt_modules
 
     from .reference import DenseReferenceGenerator
 
-    torch.manual_seed(0)
-    gen = TrajectoryGenerator(
-        cfg.obs_dim, cfg.action_dim, latent_shape=cfg.latent_shape, context_length=cfg.context_length,
-        hidden=cfg.hidden, n_layers=cfg.n_layers, n_heads=cfg.n_heads, attention_window=cfg.attention_window,
-        max_timestep=cfg.max_timestep, action_low=-1.0, action_high=1.0,
-    )
-    if generator.startswith("dense-"):
-        gen = DenseReferenceGenerator(gen, attention=generator.split("-", 1)[1])
-    elif generator != "ours":
+    if generator != "ours" and not generator.startswith("dense-"):
         raise ValueError(f"unknown generator {generator!r}")
-    prior = make_prior(cfg.latent_shape, dim=cfg.unet_dim, dim_mults=cfg.unet_mults)
-    generator_module = TensorDictModule(gen, ["observation", "action", "z"], ["action_pred"])
-    return prior, generator_module, make_return_head(cfg.latent_shape)
+    torch.manual_seed(0)
+    lpt, spec = lpt_config(cfg)
+    prior, generator_module, head = make_lpt_modules(spec, lpt, attention_window=cfg.attention_window)
+    if generator.startswith("dense-"):
+        gen = DenseReferenceGenerator(generator_module.module, attention=generator.split("-", 1)[1])
+        generator_module = TensorDictModule(gen, ["observation", "action", "z"], ["action_pred"])
+    return prior, generator_module, head
 
 
 def trajectory_batch(cfg: ModelConfig, batch: int, T: int, seed: int = 0):

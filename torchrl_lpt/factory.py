@@ -3,9 +3,9 @@ the library (:func:`~torchrl_lpt.train.train`, :func:`~torchrl_lpt.checkpoint.lo
 examples and the benchmarks.
 
 * :func:`dataset_spec` -- what a model needs from its training data (sizes, normalisation, source).
-* :func:`build_loss` -- prior ``U_alpha``, trajectory generator ``p_beta`` and return head ``p_gamma``
-  inside an :class:`~torchrl_lpt.LPTLoss` (the loss owns the three modules, so ``loss.state_dict()``
-  is the model).
+* :func:`make_lpt_modules` -- prior ``U_alpha``, trajectory generator ``p_beta`` and return head
+  ``p_gamma``; :func:`build_loss` -- the three inside an :class:`~torchrl_lpt.LPTLoss` (the loss owns
+  them, so ``loss.state_dict()`` is the model).
 * :func:`make_optimizer` / :func:`make_scheduler` -- AdamW and the linear warm-up / decay schedule.
 * :func:`resolve_target` / :func:`best_chain` / :func:`make_actor` -- the planning target ``y``, the
   plan's warm start, and the :class:`~torchrl_lpt.actor.LPTActor` sharing the loss's modules.
@@ -25,6 +25,7 @@ from .objectives import LPTLoss
 __all__ = [
     "MODEL_FIELDS",
     "dataset_spec",
+    "make_lpt_modules",
     "build_loss",
     "make_optimizer",
     "make_scheduler",
@@ -55,12 +56,21 @@ def dataset_spec(dataset) -> dict:
     }
 
 
-def build_loss(spec: dict, cfg: LPTConfig) -> LPTLoss:
-    """Prior ``U_alpha``, generator ``p_beta`` and return head ``p_gamma`` for ``spec``, inside an ``LPTLoss``.
+def make_lpt_modules(spec: dict, cfg: LPTConfig, **generator_kwargs):
+    """Prior ``U_alpha`` (``z0 -> z``), trajectory generator ``p_beta`` (``observation, action, z ->
+    action_pred``) and return head ``p_gamma`` (``z -> return_pred``) for ``spec``, as ``TensorDictModule`` s.
 
     Args:
-        spec: :func:`dataset_spec` of the training data (or a checkpoint's ``spec``).
+        spec: :func:`dataset_spec` of the training data (or a checkpoint's ``spec``); ``obs_dim``,
+            ``action_dim``, ``discrete``, ``obs_loc`` / ``obs_scale``, ``return_loc`` / ``return_scale``.
         cfg: the run's config.
+
+    Keyword Args:
+        **generator_kwargs: more :class:`~torchrl_lpt.modules.TrajectoryGenerator` arguments that no config
+            field sets (the benchmarks' ``attention_window``).
+
+    Returns:
+        ``(prior, trajectory_generator, return_head)``.
     """
     latent = cfg.latent_shape
     prior_kw = dict(dim=cfg.unet_dim, dim_mults=tuple(cfg.unet_dim_mults)) if cfg.prior == "unet" else {}
@@ -72,11 +82,23 @@ def build_loss(spec: dict, cfg: LPTConfig) -> LPTLoss:
         action_low=None if bound is None else -bound, action_high=bound, max_timestep=cfg.max_timestep,
         obs_loc=spec["obs_loc"], obs_scale=spec["obs_scale"], dropout=cfg.dropout, action_std=cfg.action_std,
         latent_init=cfg.latent_init, action_token_dropout=cfg.action_token_dropout, attention=cfg.attention,
+        **generator_kwargs,
     )
     scale = cfg.return_scale if cfg.return_scale is not None else spec["return_scale"]
     head = make_return_head(latent, hidden=cfg.return_hidden, sigma=cfg.return_sigma,
                             return_loc=spec["return_loc"], return_scale=scale)
-    return LPTLoss(prior, gen, head, langevin_steps=cfg.langevin_steps,
+    return prior, gen, head
+
+
+def build_loss(spec: dict, cfg: LPTConfig) -> LPTLoss:
+    """:func:`make_lpt_modules` inside an ``LPTLoss`` with the config's Langevin settings (the loss owns the
+    three modules, so ``loss.state_dict()`` is the model).
+
+    Args:
+        spec: :func:`dataset_spec` of the training data (or a checkpoint's ``spec``).
+        cfg: the run's config.
+    """
+    return LPTLoss(*make_lpt_modules(spec, cfg), langevin_steps=cfg.langevin_steps,
                    langevin_steps_persistent=cfg.langevin_steps_persistent,
                    langevin_step_size=cfg.langevin_step_size, langevin_grad_clip=cfg.langevin_grad_clip,
                    return_weight=cfg.return_weight)
