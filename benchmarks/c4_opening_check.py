@@ -34,7 +34,7 @@ import numpy as np
 def visited_positions(dataset, max_ply: int) -> dict[int, collections.Counter]:
     """``{ply: Counter((cur, mask))}`` of the positions before each move of either side, ply < ``max_ply``."""
     from torchrl_lpt.envs.connect_four import decode_observation
-    from torchrl_lpt.envs.connect_four_solver import play_moves
+    from torchrl_lpt.envs.connect_four.solver import play_moves
 
     obs = dataset.data["observation"]
     act = dataset.data["action"].argmax(-1)
@@ -54,7 +54,7 @@ def visited_positions(dataset, max_ply: int) -> dict[int, collections.Counter]:
 
 
 def _finished(cur: int, mask: int) -> bool:
-    from torchrl_lpt.envs.connect_four_solver import has_four
+    from torchrl_lpt.envs.connect_four.solver import has_four
 
     return bool(has_four(np.uint64(cur ^ mask))) or mask.bit_count() == 42
 
@@ -71,7 +71,7 @@ def main(argv=None) -> dict:
 
     from torchrl_lpt.data import TrajectoryDataset
     from torchrl_lpt.generators import connect_four as c4_data
-    from torchrl_lpt.envs.connect_four_solver import ConnectFourSolver
+    from torchrl_lpt.envs.connect_four.solver import ConnectFourSolver
 
     dataset = TrajectoryDataset.from_minari(c4_data.dataset_id(), root=args.root)
     positions = visited_positions(dataset, max(args.plies) + 1)

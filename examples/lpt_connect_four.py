@@ -17,7 +17,7 @@ Steps: (1) generate the ``torchrl_lpt/connect-four-v0`` dataset (or reuse the on
 and the Decision Transformer baseline on the same data (final-return specification,
 same sizes, learning rate, context and number of gradient steps as LPT), (3) play
 ``--games`` games against the stochastic ESPER opponent with
-:func:`~torchrl_lpt.envs.connect_four_policies.play_games`: LPT planned for the target
+:func:`~torchrl_lpt.envs.connect_four.policies.play_games`: LPT planned for the target
 return ``y`` (default 1, a win), DT conditioned on the same ``y`` (its most likely legal
 column, and its column sampled from the softmax), and the two behaviour policies of the
 data (specialised, epsilon-greedy optimal), (4) print and write ``results.md`` /
@@ -39,7 +39,7 @@ from torchrl_lpt.checkpoint import atomic_save
 from torchrl_lpt.config import apply_overrides
 from torchrl_lpt.data import TrajectoryDataset
 from torchrl_lpt.envs.connect_four import ConnectFourEnv
-from torchrl_lpt.envs.connect_four_policies import OptimalPolicy, SpecialisedPolicy, play_games
+from torchrl_lpt.envs.connect_four.policies import OptimalPolicy, SpecialisedPolicy, play_games
 from torchrl_lpt.factory import best_chain, make_actor
 from torchrl_lpt.generators import connect_four as c4_data
 from torchrl_lpt.presets import get_preset

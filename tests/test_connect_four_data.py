@@ -6,7 +6,7 @@ import pytest
 
 from torchrl_lpt.data import minari_io
 from torchrl_lpt.envs.connect_four import encode_observation, legal_columns
-from torchrl_lpt.envs.connect_four_solver import play_moves
+from torchrl_lpt.envs.connect_four.solver import play_moves
 from torchrl_lpt.generators import GENERATORS, connect_four, get_generator
 
 STEPS = 240

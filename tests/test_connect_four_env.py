@@ -15,7 +15,7 @@ from torchrl_lpt.envs.connect_four import (
     legal_columns,
     remap_illegal,
 )
-from torchrl_lpt.envs.connect_four_solver import ConnectFourSolver, has_four_each, play_moves
+from torchrl_lpt.envs.connect_four.solver import ConnectFourSolver, has_four_each, play_moves
 
 # A full board without any four in a row (found by a seeded random search; 0-indexed columns,
 # agent on even plies): the game is a draw after the opponent's 21st stone.

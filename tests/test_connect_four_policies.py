@@ -6,14 +6,14 @@ import pytest
 import torch
 
 from torchrl_lpt.envs.connect_four import ConnectFourEnv, ESPEROpponent
-from torchrl_lpt.envs.connect_four_policies import (
+from torchrl_lpt.envs.connect_four.policies import (
     OptimalPolicy,
     RandomPolicy,
     SpecialisedPolicy,
     evaluate_policy,
     play_games,
 )
-from torchrl_lpt.envs.connect_four_solver import ConnectFourSolver, play_moves
+from torchrl_lpt.envs.connect_four.solver import ConnectFourSolver, play_moves
 
 N = 6000  # draws per frequency check; 4 standard deviations of a rate near 0.2 is 0.021
 

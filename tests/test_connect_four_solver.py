@@ -6,8 +6,8 @@ import functools
 import numpy as np
 import pytest
 
-from torchrl_lpt.envs import connect_four_solver as S
-from torchrl_lpt.envs.connect_four_solver import (
+from torchrl_lpt.envs.connect_four import solver as S
+from torchrl_lpt.envs.connect_four.solver import (
     ILLEGAL,
     ConnectFourSolver,
     mirror,

@@ -148,3 +148,13 @@ def test_the_benchmarks_share_common_and_never_import_each_other():
                 names = [name] + [f"{name}.{a.name}" for a in node.names]
                 assert not any(n.split(".")[-1].startswith("bench_") for n in names), \
                     f"{path.name} imports {name or '.'}{[a.name for a in node.names]}: shared parts go in common.py"
+
+
+def test_connect_four_is_one_subpackage_and_its_old_module_names_alias_it():
+    import torchrl_lpt.envs.connect_four_policies as old_policies
+    import torchrl_lpt.envs.connect_four_solver as old_solver
+    from torchrl_lpt.envs import connect_four
+    from torchrl_lpt.envs.connect_four import env, policies, solver
+
+    assert old_solver is solver and old_policies is policies
+    assert connect_four.ConnectFourEnv is env.ConnectFourEnv

@@ -4,7 +4,7 @@
   flattened observations (:mod:`~torchrl_lpt.envs.pointmaze`); :func:`make_pointmaze_env`
   is the gymnasium env under it.
 * :class:`ConnectFourEnv` -- Connect Four against ESPER's stochastic opponent
-  (:mod:`~torchrl_lpt.envs.connect_four`).
+  (:mod:`~torchrl_lpt.envs.connect_four`: env, solver, policies).
 """
 import importlib
 

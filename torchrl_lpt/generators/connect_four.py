@@ -34,8 +34,8 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from ..envs.connect_four import OBS_DIM, ConnectFourGame, ESPEROpponent, encode_observation
-from ..envs.connect_four_policies import OptimalPolicy, SpecialisedPolicy
-from ..envs.connect_four_solver import (
+from ..envs.connect_four.policies import OptimalPolicy, SpecialisedPolicy
+from ..envs.connect_four.solver import (
     DEFAULT_EXACT_FROM_PLY,
     DEFAULT_HEURISTIC_DEPTH,
     WIDTH,
@@ -215,7 +215,7 @@ def generate(name: str = "connect-four", *, steps: int | None = None, root=None,
         workers: processes (the games are split evenly; 1 runs in this process).
         n_boards: games played side by side per process.
         exact_from_ply, heuristic_depth: the solver's, see
-            :class:`~torchrl_lpt.envs.connect_four_solver.ConnectFourSolver`.
+            :class:`~torchrl_lpt.envs.connect_four.solver.ConnectFourSolver`.
         progress: show a progress bar (single process) and print the outcome table.
 
     Returns:

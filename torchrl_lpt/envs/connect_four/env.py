@@ -18,7 +18,7 @@ move (a full column) is remapped to the leftmost open column, as in ESPER; the
 column actually played is reported as ``("next", "played_column")``. The legal
 columns are ``action_mask`` (bool ``[7]``), so masked policies never need the remap.
 
-Boards are kept as bitboards (see :mod:`torchrl_lpt.envs.connect_four_solver`):
+Boards are kept as bitboards (see :mod:`torchrl_lpt.envs.connect_four.solver`):
 ``agent`` holds the agent's stones, ``mask`` all stones, both uint64 ``[N]``.
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Categorical, Composite, OneHot, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_lpt.envs.connect_four_solver import (
+from .solver import (
     BOTTOM_MASK,
     COLUMN_MASKS,
     HEIGHT,
