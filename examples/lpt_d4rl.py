@@ -271,11 +271,11 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         return None
     init = best_chain(result.chains(), dataset.returns)
     # does the plan carry information? (posterior collapse check, torchrl_lpt.diagnostics)
-    diagnostics = {}
-    for label, w in (("LPT", cfg.guidance_weight), ("LPT-EI", cfg.guidance_weight_ei)):
-        diagnostics[label] = diagnose_dataset(result.loss, dataset, heldout=heldout, target_return=target,
-                                              guidance_weight=w, plan_init=init, plan_steps=cfg.plan_langevin_steps,
-                                              plan_step_size=cfg.plan_step_size, seed=seed)
+    # (one set of posterior chains, one plan per guidance weight: LPT's and LPT-EI's)
+    diagnostics = dict(zip(("LPT", "LPT-EI"), diagnose_dataset(
+        result.loss, dataset, heldout=heldout, target_return=target,
+        guidance_weight=(cfg.guidance_weight, cfg.guidance_weight_ei), plan_init=init,
+        plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)))
     print(f"seed {seed} plan diagnostics ({'held-out' if heldout is not None else 'training'} trajectories): "
           + diagnostics["LPT"].format())
     scores, rollouts = {}, {}

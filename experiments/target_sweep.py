@@ -1,6 +1,6 @@
 """How the plan and the score move with the target return y and the guidance weight w.
 
-    python experiments/target_sweep.py RUN/seed0/checkpoint.pt --root DIR [--targets 0 q0.9 data_max ref_max env_target]
+    python experiments/target_sweep.py RUN/seed0/checkpoint.pt [--root DIR] [--targets 0 q0.9 data_max ref_max env_target]
 
 For one trained model (a checkpoint of ``examples/lpt_d4rl.py``) and each ``(y, w)``: the
 plans' predicted return ``r(U(z))`` and ``||z0||`` (64 plans, against the training
@@ -10,21 +10,29 @@ posteriors' norm, from the stored chains), and the normalised score of the actor
 from __future__ import annotations
 
 import argparse
-import functools
+import importlib.util
 import json
+from pathlib import Path
 
 import torch
 
 from torchrl_lpt.data import TrajectoryDataset
-from torchrl_lpt.envs.pointmaze import make_pointmaze_torchrl_env
 from torchrl_lpt.eval import evaluate
 from torchrl_lpt.train import best_chain, load_checkpoint, make_actor, resolve_target
+
+
+def example_env_factory():
+    """``env_factory(dataset, dataset_id, root)`` of examples/lpt_d4rl.py: the env the example evaluates on."""
+    spec = importlib.util.spec_from_file_location("lpt_d4rl", Path(__file__).parents[1] / "examples" / "lpt_d4rl.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.env_factory
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint")
-    p.add_argument("--root", required=True)
+    p.add_argument("--root", default=None, help="Minari root (default $MINARI_DATASETS_PATH or ~/.minari/datasets)")
     p.add_argument("--targets", nargs="+", default=["0", "q0.9", "data_max", "ref_max", "env_target"])
     p.add_argument("--weights", type=float, nargs="+", default=[1.0, 3.0])
     p.add_argument("--episodes", type=int, default=10)
@@ -39,10 +47,10 @@ def main(argv=None):
     train = full if n_train == len(full) else full.split((len(full) - n_train) / len(full), seed=0)[0]
     init = best_chain(state["chains"], train.returns)
     post_norm = float(state["chains"]["z0_chain"][state["chains"]["z0_chain_valid"]].flatten(1).norm(dim=1).mean())
-    make_env = functools.partial(make_pointmaze_torchrl_env, train.metadata["name"])
+    make_env, _ = example_env_factory()(train, state["spec"]["source"], args.root)
     rows = []
     print(f"training posteriors ||z0|| {post_norm:.2f}; data returns max {float(train.returns.max()):g}")
-    print("| y | w | r(U(z)) | ||z0|| | score | success |\n| --- | --- | --- | --- | --- | --- |")
+    print("| y | w | r(U(z)) | ||z0|| | score | return | success |\n| --- | --- | --- | --- | --- | --- | --- |")
     for t in args.targets:
         y = float(torch.quantile(train.returns.float(), float(t[1:]))) if t.startswith("q") else resolve_target(
             t, cfg, {"return_max": float(train.returns.max())}, train.ref_scores)
@@ -56,10 +64,12 @@ def main(argv=None):
                          ref_scores=train.ref_scores, max_steps=cfg.max_episode_steps, parallel=False)
             row = {"target": t, "y": y, "w": w, "plan_return_pred": pred,
                    "plan_z0_norm": float(z0.flatten(1).norm(dim=1).mean()), "score": r.score,
-                   "success": float(r.success.mean())}
+                   "return_mean": float(r.returns.mean()), "returns": r.returns.tolist(),
+                   "success": None if r.success is None else float(r.success.mean())}
             rows.append(row)
+            success = "-" if row["success"] is None else f"{row['success']:.0%}"
             print(f"| {t} ({y:.3g}) | {w:g} | {pred:.3g} | {row['plan_z0_norm']:.2f} | {r.score:.1f} | "
-                  f"{row['success']:.0%} |", flush=True)
+                  f"{row['return_mean']:.1f} | {success} |", flush=True)
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"posterior_z0_norm": post_norm, "rows": rows}, f, indent=2)

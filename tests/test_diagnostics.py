@@ -78,3 +78,25 @@ def test_one_step_trajectories_are_diagnosed():
     data["mask"][0, 1:] = False
     d = plan_diagnostics(make_loss().eval(), data, target_return=1.0, posterior_steps=3, plan_steps=3)
     assert d.info_gain_future == d.info_gain_future  # not NaN
+
+
+def test_several_guidance_weights_share_the_posterior_and_plan_each():
+    """One call with (w1, w5): the same posterior figures for both weights, w1's plan as in a call with w1
+    alone, and a larger w pushes the plan's predicted return towards a target above the data."""
+    torch.manual_seed(0)
+    loss = trained(make_loss()).eval()
+    data = two_mode_dataset(16)
+    kw = dict(target_return=1.5, seed=3, posterior_steps=5, plan_steps=30)
+    one = plan_diagnostics(loss, data, guidance_weight=1.0, **kw)
+    both = plan_diagnostics(loss, data, guidance_weight=(1.0, 5.0), **kw)
+    assert isinstance(both, list) and len(both) == 2
+    for f, a in both[0].to_dict().items():
+        b, c = both[1].to_dict()[f], one.to_dict()[f]
+        if not f.startswith("plan_"):
+            assert a == b, f
+        # the prior plan of the top trajectories is drawn after every plan: the gains against it differ
+        if f not in ("plan_gain_top", "posterior_gain_top"):
+            assert a == c, f
+    assert both[1].plan_return_pred > both[0].plan_return_pred
+    with pytest.raises(ValueError, match="non-empty sequence"):
+        plan_diagnostics(loss, data, guidance_weight=(), **kw)

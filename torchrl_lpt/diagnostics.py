@@ -36,6 +36,7 @@ import json
 import math
 import sys
 from dataclasses import asdict, dataclass
+from typing import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -152,7 +153,8 @@ def posterior_chains(loss, batch: TensorDictBase, *, n_chains: int = 2, n_steps:
     return torch.stack(z0s), e0, e1
 
 
-def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float, guidance_weight: float = 1.0,
+def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float,
+                     guidance_weight: float | Sequence[float] = 1.0,
                      top: TensorDictBase | None = None, n_chains: int = 2, posterior_steps: int = 30,
                      plan_steps: int = 20, plan_step_size: float | None = None, plan_init: torch.Tensor | None = None,
                      seed: int = 0) -> PlanDiagnostics:
@@ -164,13 +166,19 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
             (held-out trajectories, ideally), ``B >= 2``.
 
     Keyword Args:
-        target_return: the planning target ``y`` (data units). guidance_weight: ``w``.
+        target_return: the planning target ``y`` (data units). guidance_weight: ``w``, or a sequence of
+            weights: then a list of :class:`PlanDiagnostics`, one per weight, whose posterior figures
+            (everything but ``plan_*``) are computed once and shared.
         top: ``[B_top]`` top-return trajectories (default: the top quarter of ``trajectories``).
         n_chains, posterior_steps: posterior chains per trajectory and their length (from noise).
         plan_steps, plan_step_size, plan_init: the planning sampler (``plan_init`` ``[*latent_shape]``,
             e.g. the best training trajectory's chain; default noise).
         seed: seeds every random draw, so two calls on the same model agree.
     """
+    several = not isinstance(guidance_weight, (int, float))
+    weights = [float(w) for w in guidance_weight] if several else [float(guidance_weight)]
+    if not weights:
+        raise ValueError("guidance_weight: give a weight or a non-empty sequence of weights")
     B = trajectories.batch_size[0] if trajectories.batch_dims else 0
     if B < 2:
         raise ValueError(f"plan_diagnostics needs at least 2 trajectories, got {B}")
@@ -209,23 +217,25 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     same = (flat[0] - flat[1]).norm(dim=-1).mean()
     cross = (flat[0] - flat[1].roll(1, 0)).norm(dim=-1).mean()
 
-    # planning, and what the plans do to the top trajectories' likelihood
     n_top = top.batch_size[0]
     z0_top, _, _ = posterior_chains(loss, top, n_chains=1, n_steps=posterior_steps, generator=g)
     z_top = _z(loss, z0_top[0])
+    # planning for each weight (the posterior figures are shared), then what the plans do to the top
+    # trajectories' likelihood against a prior plan
     init = None if plan_init is None else plan_init.expand(n_top, *loss.latent_shape).clone()
-    with torch.enable_grad():
-        z0_plan = infer_plan(loss.prior, loss.return_head, torch.full((n_top,), float(target_return)), loss.latent_shape,
-                             return_pred_key=k.return_pred,
-                             guidance_weight=guidance_weight, n_steps=plan_steps,
-                             step_size=plan_step_size or loss.langevin_step_size, z0_init=init, generator=g)
-    z_plan = _z(loss, z0_plan)
-    z_prior_top = _z(loss, torch.randn(z0_plan.shape, generator=g))
+    plans = []
+    for w in weights:
+        with torch.enable_grad():
+            z0_plan = infer_plan(loss.prior, loss.return_head, torch.full((n_top,), float(target_return)),
+                                 loss.latent_shape, return_pred_key=k.return_pred, guidance_weight=w,
+                                 n_steps=plan_steps, step_size=plan_step_size or loss.langevin_step_size,
+                                 z0_init=None if init is None else init.clone(), generator=g)
+        plans.append(z0_plan)
+    z_prior_top = _z(loss, torch.randn((n_top, *loss.latent_shape), generator=g))
     lp_top_prior = action_log_prob_per_step(loss, top, z_prior_top)
     with torch.no_grad():
-        plan_pred = loss.predict_return(z_plan).mean()
         top_pred = loss.predict_return(z_top).mean()
-    return PlanDiagnostics(
+    shared = dict(
         n_traj=B,
         info_gain=float((lp_own - lp_prior).mean()),
         info_gain_other=float((lp_own - lp_other).mean()),
@@ -233,21 +243,31 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         chain_distance_ratio=float(same / cross),
         energy_start=float(e_start.mean()), energy_end=float(e_end.mean()),
         target_return=float(target_return),
-        plan_return_pred=float(plan_pred),
         top_return_mean=float(top.get(loss.tensor_keys.return_).float().mean()),
         top_posterior_return_pred=float(top_pred),
-        plan_z0_norm=float(z0_plan.flatten(1).norm(dim=-1).mean()),
         posterior_z0_norm=float(flat[0].norm(dim=-1).mean()),
-        plan_gain_top=float((action_log_prob_per_step(loss, top, z_plan) - lp_top_prior).mean()),
         posterior_gain_top=float((action_log_prob_per_step(loss, top, z_top) - lp_top_prior).mean()),
         # nats depend on the likelihood's sigma_a; ||a - mu||^2 does not: compare models with this
         info_gain_future=float(gain_future.mean()),
         info_gain_sq_error=float("nan") if gen.discrete else float((lp_own - lp_prior).mean()) * 2 * gen.action_std**2,
     )
+    out = []
+    for z0_plan in plans:
+        z_plan = _z(loss, z0_plan)
+        with torch.no_grad():
+            plan_pred = loss.predict_return(z_plan).mean()
+        out.append(PlanDiagnostics(
+            **shared,
+            plan_return_pred=float(plan_pred),
+            plan_z0_norm=float(z0_plan.flatten(1).norm(dim=-1).mean()),
+            plan_gain_top=float((action_log_prob_per_step(loss, top, z_plan) - lp_top_prior).mean()),
+        ))
+    return out if several else out[0]
 
 
 def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_traj: int = 128, n_top: int = 32,
-                     guidance_weight: float = 1.0, plan_init: torch.Tensor | None = None, plan_steps: int = 20,
+                     guidance_weight: float | Sequence[float] = 1.0, plan_init: torch.Tensor | None = None,
+                     plan_steps: int = 20,
                      plan_step_size: float | None = None, seed: int = 0) -> PlanDiagnostics:
     """:func:`plan_diagnostics` on ``n_traj`` random trajectories of ``heldout`` (or of ``dataset``, the
     training data, when there is no held-out set) and on its ``n_top`` best ones."""
