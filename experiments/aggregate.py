@@ -29,9 +29,25 @@ def load(paths):
     return per_seed, meta
 
 
+def methods_of(per_seed: dict) -> list[str]:
+    first = per_seed[min(per_seed, key=int)]
+    return [m for m in first if isinstance(first[m], dict) and "score" in first[m]]
+
+
+def plot(per_seed: dict, meta: dict, path) -> None:
+    from torchrl_lpt.plots import score_intervals
+
+    seeds = sorted(per_seed, key=int)
+    methods = methods_of(per_seed)
+    scores = [[per_seed[s][m]["score"] for s in seeds] for m in methods]
+    score_intervals(methods, scores, [bootstrap_ci(x) for x in scores], path,
+                    title=f"{meta['dataset']}, seeds {seeds}, {meta['episodes']} episodes per seed",
+                    xlabel=meta["score_label"])
+
+
 def table(per_seed: dict, meta: dict) -> str:
     seeds = sorted(per_seed, key=int)
-    methods = [m for m in per_seed[seeds[0]] if isinstance(per_seed[seeds[0]][m], dict) and "score" in per_seed[seeds[0]][m]]
+    methods = methods_of(per_seed)
     lines = [f"{meta['dataset']}: {meta['score_label']}; seeds {seeds}; target y={meta['target_return']:g}; "
              f"{meta['episodes']} episodes per seed; {meta['train_steps']} LPT gradient steps", "",
              "| method | score mean ± std | 95 % CI (bootstrap over seeds) | success | per seed |",
@@ -51,7 +67,8 @@ def table(per_seed: dict, meta: dict) -> str:
         lines += ["", "| LPT diagnostic (held-out trajectories) | mean over seeds | per seed |", "| --- | --- | --- |"]
         for k in keys:
             vals = np.array([d.get(k, float("nan")) for d in diags], dtype=float)
-            lines.append(f"| `{k}` | {np.nanmean(vals):+.4g} | " + ", ".join(f"{x:.3g}" for x in vals) + " |")
+            mean = np.nanmean(vals) if np.isfinite(vals).any() else float("nan")
+            lines.append(f"| `{k}` | {mean:+.4g} | " + ", ".join(f"{x:.3g}" for x in vals) + " |")
     times = [per_seed[s].get("train_time_s") for s in seeds]
     lines += ["", f"LPT training wall time per seed: {min(times):.0f}-{max(times):.0f} s"]
     return "\n".join(lines)
@@ -60,13 +77,16 @@ def table(per_seed: dict, meta: dict) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+")
-    p.add_argument("--out", default=None)
+    p.add_argument("--out", default=None, help="write the table (Markdown) here")
+    p.add_argument("--plot", default=None, help="draw the scores (PNG) here")
     args = p.parse_args(argv)
     per_seed, meta = load(args.runs)
     text = table(per_seed, meta)
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")
+    if args.plot:
+        plot(per_seed, meta, args.plot)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
 """Figures: what each panel shows."""
+import pytest
 from torchrl_lpt import plots
 
 
@@ -12,3 +13,47 @@ def test_learning_curve_has_an_evaluation_panel_only_with_evaluations(monkeypatc
     assert [len(f.axes) for f in figures] == [1, 2]
     assert [a.get_title() for a in figures[1].axes] == ["training", "evaluation"]
     assert figures[1].axes[1].lines[0].get_ydata().tolist() == [12.0]
+
+
+def test_score_intervals_draws_each_method_its_mean_seeds_and_interval(monkeypatch, tmp_path):
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig))
+    plots.score_intervals(["LPT", "BC"], [[1.0, 3.0, 5.0], [7.0]], [(1.5, 4.5), (float("nan"), float("nan"))],
+                          tmp_path / "s.png")
+    ax = figures[0].axes[0]
+    assert [t.get_text() for t in ax.get_yticklabels()] == ["LPT", "BC"]
+    bars = sorted((p.get_y() + p.get_height() / 2, p.get_width()) for p in ax.patches)
+    assert [w for _, w in bars] == [7.0, 3.0]  # BC (bottom row): its one seed; LPT: the mean of three
+    dots = [line.get_xdata().tolist() for line in ax.lines if line.get_marker() == "o"]
+    assert sorted(map(len, dots)) == [1, 3]
+    whiskers = [line.get_xdata().tolist() for line in ax.lines if line.get_marker() in ("None", "", None)
+                and line.get_linestyle() == "-" and len(line.get_xdata()) == 2 and line.get_xdata()[0] != 0]
+    assert whiskers == [[1.5, 4.5]]  # one interval: one seed has none
+
+
+def test_aggregate_merges_runs_by_seed(tmp_path):
+    import json
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import aggregate
+
+    def run(name, seeds):
+        d = tmp_path / name
+        d.mkdir()
+        per_seed = {str(s): {"LPT": {"score": float(s), "success": None}, "BC": {"score": -float(s), "success": None},
+                             "train_time_s": 10.0 + s} for s in seeds}
+        d.joinpath("results.json").write_text(json.dumps(
+            {"dataset": "x", "score_label": "normalized score", "target_return": 1.0, "episodes": 2,
+             "train_steps": 3, "per_seed": per_seed}))
+        return d
+
+    a, b = run("a", [0, 1]), run("b", [2, 3, 4])
+    per_seed, meta = aggregate.load([a, b])
+    text = aggregate.table(per_seed, meta)
+    assert "| LPT | 2.0 ± 1.4 |" in text and "| BC | -2.0 ± 1.4 |" in text and "0.0, 1.0, 2.0, 3.0, 4.0" in text
+    assert "wall time per seed: 10-14 s" in text
+    aggregate.plot(per_seed, meta, tmp_path / "p.png")
+    assert (tmp_path / "p.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="seed 2 appears in two runs"):
+        aggregate.load([a, b, run("c", [2])])

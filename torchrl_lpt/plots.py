@@ -125,3 +125,23 @@ def latent_tsne(z0_train, z0_plan, z_train, z_plan, path, *, train_returns=None,
         if c is not None:
             fig.colorbar(sc, ax=ax, label="return y")
     return _save(fig, path)
+
+
+def score_intervals(methods: Sequence[str], per_seed_scores: Sequence[Sequence[float]],
+                    intervals: Sequence[tuple[float, float]], path, *, title: str = "",
+                    xlabel: str = "normalized score") -> Path:
+    """Each method's seeds (dots), their mean (bar) and a 95 % interval of the mean (whisker), one row a method."""
+    fig, ax = plt.subplots(figsize=(6.4, 0.5 * len(methods) + 1.2))
+    rows = np.arange(len(methods))[::-1]
+    for row, scores, (lo, hi) in zip(rows, per_seed_scores, intervals):
+        scores = np.asarray(scores, dtype=float)
+        ax.barh(row, scores.mean(), color="#9ecae1", height=0.6)
+        if lo == lo and hi == hi:  # one seed: no interval
+            ax.plot([lo, hi], [row, row], color="black", lw=1.5)
+            ax.plot([lo, lo, hi, hi], [row - 0.15, row + 0.15, row - 0.15, row + 0.15], "|", color="black")
+        ax.plot(scores, np.full(len(scores), row), "o", color="#08519c", ms=4)
+    ax.set_yticks(rows, methods)
+    ax.axvline(0, color="grey", lw=0.8)
+    ax.set_xlabel(xlabel + " (bar: mean over seeds; line: 95 % bootstrap CI; dots: seeds)")
+    ax.set_title(title, fontsize=9)
+    return _save(fig, path)
