@@ -142,6 +142,7 @@ def score_intervals(methods: Sequence[str], per_seed_scores: Sequence[Sequence[f
         ax.plot(scores, np.full(len(scores), row), "o", color="#08519c", ms=4)
     ax.set_yticks(rows, methods)
     ax.axvline(0, color="grey", lw=0.8)
-    ax.set_xlabel(xlabel + " (bar: mean over seeds; line: 95 % bootstrap CI; dots: seeds)")
-    ax.set_title(title, fontsize=9)
+    ax.set_xlabel(xlabel)
+    ax.set_title((title + "\n" if title else "") + "bar: mean over seeds; line: 95 % bootstrap CI; dots: seeds",
+                 fontsize=9)
     return _save(fig, path)
