@@ -11,7 +11,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Unbounded
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS, infer_plan
+from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS, eval_mode, infer_plan
 from .modules.cache import TrajectoryKVCache
 from .modules.wiring import latent_key, single_in_key
 
@@ -252,16 +252,8 @@ class LPTActor(TensorDictModuleBase):
             raise KeyError(f"LPTActor needs {self.is_init_key!r}: append torchrl.envs.InitTracker() to the env "
                            "(and actor.make_tensordict_primer() for its per-env state)")
         modules = (self.prior, self.trajectory_generator, self.return_head)
-        modes = [m.training for m in modules]
-        try:
-            for m, mode in zip(modules, modes):
-                if mode:
-                    m.eval()  # acting is inference: no dropout, whatever the loss left the modules in
+        with eval_mode(*modules):  # acting is inference: no dropout, whatever the loss left the modules in
             return self._act(tensordict)
-        finally:
-            for m, mode in zip(modules, modes):
-                if mode:
-                    m.train()
 
     def _act(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch_shape = tensordict.batch_size

@@ -41,7 +41,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from .langevin import frozen_parameters, infer_plan, langevin_sample
+from .langevin import eval_mode, frozen_parameters, infer_plan, langevin_sample
 
 __all__ = ["PlanDiagnostics", "plan_diagnostics", "diagnose_dataset", "posterior_chains", "action_log_prob_per_step",
            "crop_batch", "main"]
@@ -132,24 +132,16 @@ def posterior_chains(loss, batch: TensorDictBase, *, n_chains: int = 2, n_steps:
     B = batch.batch_size[0]
     step_size = loss.langevin_step_size if step_size is None else step_size
     modules = (loss.prior, loss.trajectory_generator, loss.return_head)
-    modes = [m.training for m in modules]
-    target = None
     z0s, e0, e1 = [], 0.0, 0.0
-    try:
-        for m in modules:
-            m.eval()
-        with frozen_parameters(*modules):
-            target = loss.log_posterior(batch)
-            for _ in range(n_chains):
-                init = torch.randn((B, *loss.latent_shape), generator=generator)
-                res = langevin_sample(target, init, n_steps=n_steps, step_size=step_size,
-                                      grad_clip=loss.langevin_grad_clip, generator=generator, final_log_prob=True)
-                z0s.append(res.z0)
-                e0 = e0 - res.log_prob_init / n_chains
-                e1 = e1 - res.log_prob_final / n_chains
-    finally:
-        for m, mode in zip(modules, modes):
-            m.train(mode)
+    with eval_mode(*modules), frozen_parameters(*modules):
+        target = loss.log_posterior(batch)
+        for _ in range(n_chains):
+            init = torch.randn((B, *loss.latent_shape), generator=generator)
+            res = langevin_sample(target, init, n_steps=n_steps, step_size=step_size,
+                                  grad_clip=loss.langevin_grad_clip, generator=generator, final_log_prob=True)
+            z0s.append(res.z0)
+            e0 = e0 - res.log_prob_init / n_chains
+            e1 = e1 - res.log_prob_final / n_chains
     return torch.stack(z0s), e0, e1
 
 

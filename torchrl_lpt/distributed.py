@@ -44,7 +44,8 @@ __all__ = ["DataParallel", "setup", "launched_by_torchrun"]
 
 # One training step's cross-rank scalars, summed: valid steps, trajectories, Ctrl-C flags,
 # non-finite flags, then the metrics weighted by trajectories (averaged over the global batch).
-_METRICS = ("loss_action", "loss_return", "energy_before", "energy_after", "return_error")
+# what each optimizer step reports (the loss outputs averaged over the batch), here and in train.py
+STEP_METRICS = ("loss_action", "loss_return", "energy_before", "energy_after", "return_error")
 
 
 def launched_by_torchrun() -> bool:
@@ -181,13 +182,13 @@ class DataParallel:
         stats = torch.stack([n_valid.double().to(dev), torch.tensor(float(n_traj), dtype=torch.float64, device=dev),
                              torch.tensor(float(stop), dtype=torch.float64, device=dev),
                              (~torch.isfinite(local.detach())).double().to(dev),
-                             *(out[k].detach().double().to(dev) * n_traj for k in _METRICS)])
+                             *(out[k].detach().double().to(dev) * n_traj for k in STEP_METRICS)])
         dist.all_reduce(stats)
         stats = stats.cpu()  # one host sync per step, as the single-process loop's .item() calls
         total_valid, total_traj = stats[0], stats[1]
         share_valid = (n_valid.clamp_min(1).cpu().double() / total_valid.clamp_min(1)).item()
         objective = out["loss_action"] * share_valid + out["loss_return"] * (n_traj / total_traj.item())
-        metrics = None if stats[3] > 0 else {k: float(v / total_traj) for k, v in zip(_METRICS, stats[4:])}
+        metrics = None if stats[3] > 0 else {k: float(v / total_traj) for k, v in zip(STEP_METRICS, stats[4:])}
         return objective, bool(stats[2] > 0), metrics
 
     def all_reduce_gradients(self, parameters) -> None:

@@ -73,6 +73,19 @@ def frozen_parameters(*modules: torch.nn.Module) -> Iterator[None]:
             p.requires_grad_(True)
 
 
+@contextlib.contextmanager
+def eval_mode(*modules: torch.nn.Module) -> Iterator[None]:
+    """The modules in eval mode (no dropout) for the block, then each back in the mode it had."""
+    modes = [m.training for m in modules]
+    try:
+        for m in modules:
+            m.eval()
+        yield
+    finally:
+        for m, mode in zip(modules, modes):
+            m.train(mode)
+
+
 def langevin_sample(
     log_prob_fn: Callable[[torch.Tensor], torch.Tensor],
     z0: torch.Tensor,

@@ -10,7 +10,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from .langevin import OFFICIAL_LANGEVIN_STEP, frozen_parameters, langevin_sample, standard_normal_log_prob
+from .langevin import OFFICIAL_LANGEVIN_STEP, eval_mode, frozen_parameters, langevin_sample, standard_normal_log_prob
 from .modules.wiring import find_part, latent_key, single_in_key
 
 __all__ = ["LPTLoss"]
@@ -391,24 +391,17 @@ class LPTLoss(LossModule):
         # a host sync, and a torch.compile graph break: the loop length depends on the chains' state
         n_steps = self.langevin_steps if steps is None else int(steps.max())
         modules = (self.prior, self.trajectory_generator, self.return_head)
-        modes = [m.training for m in modules]
-        try:
-            for m in modules:
-                m.eval()
-            with frozen_parameters(*modules):
-                return langevin_sample(
-                    self._target(batch),
-                    z_init,
-                    n_steps=n_steps,
-                    step_size=self.langevin_step_size,
-                    noise=self.langevin_noise,
-                    grad_clip=self.langevin_grad_clip,
-                    steps_per_sample=steps,
-                    final_log_prob=True,
-                )
-        finally:
-            for m, mode in zip(modules, modes):
-                m.train(mode)
+        with eval_mode(*modules), frozen_parameters(*modules):
+            return langevin_sample(
+                self._target(batch),
+                z_init,
+                n_steps=n_steps,
+                step_size=self.langevin_step_size,
+                noise=self.langevin_noise,
+                grad_clip=self.langevin_grad_clip,
+                steps_per_sample=steps,
+                final_log_prob=True,
+            )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = self._read(tensordict)

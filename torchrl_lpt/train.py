@@ -35,6 +35,7 @@ from .chains import chain_columns, set_chain_columns
 from .checkpoint import (atomic_save, check_architecture, check_spec, load_checkpoint, read_checkpoint,  # noqa: F401
                          save_checkpoint)
 from .config import LPTConfig
+from .distributed import STEP_METRICS
 from .distributed import setup as setup_distributed
 from .factory import (best_chain, build_loss, dataset_spec, make_actor, make_optimizer,  # noqa: F401
                       make_scheduler, resolve_target)
@@ -301,9 +302,12 @@ class TrainingRun:
             if ddp_metrics is None:
                 raise FloatingPointError(f"step {step}: non-finite loss on a rank; lower lr or "
                                          "langevin_step_size")
-        if not torch.isfinite(objective):
-            raise FloatingPointError(f"step {step}: non-finite loss (loss_action={out['loss_action'].item()}, "
-                                     f"loss_return={out['loss_return'].item()}); lower lr or langevin_step_size")
+        else:  # one host sync for the finiteness check and the step's metrics
+            values = torch.stack([objective.detach().double(), *(out[k].detach().double() for k in STEP_METRICS)])
+            objective_value, *values = values.tolist()
+            if not math.isfinite(objective_value):
+                raise FloatingPointError(f"step {step}: non-finite loss (loss_action={values[0]}, "
+                                         f"loss_return={values[1]}); lower lr or langevin_step_size")
         self.optimizer.zero_grad(set_to_none=True)
         objective.backward()
         if ddp is not None:
@@ -311,9 +315,7 @@ class TrainingRun:
         grad_norm = nn.utils.clip_grad_norm_(loss.parameters(), cfg.grad_clip) if cfg.grad_clip else None
         self.optimizer.step()
         self.scheduler.step()
-        metrics = ddp_metrics if ddp is not None else {
-            k: out[k].item() for k in ("loss_action", "loss_return", "energy_before", "energy_after",
-                                       "return_error")}
+        metrics = ddp_metrics if ddp is not None else dict(zip(STEP_METRICS, values))
         metrics["lr"] = self.scheduler.get_last_lr()[0]
         if grad_norm is not None:
             metrics["grad_norm"] = float(grad_norm)
