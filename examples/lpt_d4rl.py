@@ -141,6 +141,11 @@ def parse_args(argv=None):
     needs_dt = [b for b in args.baseline if BASELINES[b][1] == "dt"]
     if needs_dt and importlib.util.find_spec("transformers") is None:
         p.error(f"--baseline {needs_dt[0]} needs transformers: pip install -e '.[dt]'")
+    if not args.no_plots:
+        try:
+            plots.require_plots()
+        except ImportError as err:
+            p.error(f"{err} (or pass --no-plots)")
     return args
 
 

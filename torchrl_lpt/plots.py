@@ -1,20 +1,38 @@
-"""Figures of a run (matplotlib, Agg backend): learning curve, maze trajectories (paper Fig. 2), latent t-SNE (Fig. 3)."""
+"""Figures of a run (matplotlib, Agg backend): learning curve, maze trajectories (paper Fig. 2), latent t-SNE (Fig. 3).
+
+The ``[plots]`` extra (``pip install "torchrl_lpt[plots]"``: matplotlib, scikit-learn for the
+t-SNE): this module imports without it, and each figure raises an ``ImportError`` naming the extra.
+"""
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Sequence
 
-import matplotlib
+import numpy as np
+import torch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+from ._extras import require
 
-__all__ = ["learning_curve", "maze_trajectories", "latent_tsne", "posterior_z0"]
+__all__ = ["require_plots", "learning_curve", "maze_trajectories", "latent_tsne", "posterior_z0", "score_intervals"]
+
+
+@functools.cache
+def _pyplot():
+    """``matplotlib.pyplot``, switched to the Agg backend (files only, no display) on first use."""
+    matplotlib = require("matplotlib", "plots", "torchrl_lpt.plots")
+    matplotlib.use("Agg")
+    return require("matplotlib.pyplot", "plots", "torchrl_lpt.plots")
+
+
+def require_plots() -> None:
+    """Raise the ``ImportError`` naming the ``[plots]`` extra now, before a run that ends in figures."""
+    _pyplot()
+    require("sklearn.manifold", "plots", "the latent t-SNE figure")
 
 
 def _save(fig, path) -> Path:
+    plt = _pyplot()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
@@ -32,6 +50,7 @@ def learning_curve(history: Sequence[dict], path, *, title: str = "") -> Path:
     Args:
         history: :attr:`~torchrl_lpt.train.TrainResult.history` (dicts with ``step`` and metrics).
     """
+    plt = _pyplot()
     evals = []
     for key in ("eval/normalized_score", "eval/return_mean"):
         evals = [(h["step"], h[key]) for h in history if key in h]
@@ -61,6 +80,7 @@ def learning_curve(history: Sequence[dict], path, *, title: str = "") -> Path:
 
 def _draw_maze(ax, maze_name: str) -> np.ndarray:
     """Walls as grey squares, the goal as a star; returns the goal ``[2]``."""
+    plt = _pyplot()
     from .envs.pointmaze import make_pointmaze_env, maze_task
 
     maze = make_pointmaze_env(maze_name, eval=True).unwrapped.maze
@@ -86,6 +106,7 @@ def maze_trajectories(maze_name: str, train_xy: Sequence[np.ndarray], rollout_xy
     Args:
         train_xy, rollout_xy: lists of ``[T_i, 2]`` point positions.
     """
+    plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(9, 4.5))
     for ax, paths, title in zip(axes, (train_xy, rollout_xy), titles):
         _draw_maze(ax, maze_name)
@@ -108,8 +129,8 @@ def posterior_z0(loss, batch) -> torch.Tensor:
 
 def latent_tsne(z0_train, z0_plan, z_train, z_plan, path, *, train_returns=None, seed: int = 0) -> Path:
     """Paper Fig. 3: t-SNE of training-posterior ``z0`` vs planned ``z0`` (left) and of ``z = U(z0)`` (right)."""
-    from sklearn.manifold import TSNE
-
+    TSNE = require("sklearn.manifold", "plots", "the latent t-SNE figure").TSNE
+    plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
     for ax, (a, b), title in zip(axes, ((z0_train, z0_plan), (z_train, z_plan)), ("z0", "z = U(z0)")):
         a = np.asarray(torch.as_tensor(a).flatten(1))
@@ -131,6 +152,7 @@ def score_intervals(methods: Sequence[str], per_seed_scores: Sequence[Sequence[f
                     intervals: Sequence[tuple[float, float]], path, *, title: str = "",
                     xlabel: str = "normalized score") -> Path:
     """Each method's seeds (dots), their mean (bar) and a 95 % interval of the mean (whisker), one row a method."""
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 0.5 * len(methods) + 1.2))
     rows = np.arange(len(methods))[::-1]
     for row, scores, (lo, hi) in zip(rows, per_seed_scores, intervals):

@@ -49,6 +49,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.data import Unbounded
 
+from .._extras import require
 from ._common import LossLog, check_steps, config_from
 
 __all__ = ["DTConfig", "dt_config", "DTNet", "make_dt_actor", "sample_windows", "discrete_dt_loss", "DTPolicy", "DTResult",
@@ -100,11 +101,7 @@ def dt_config(base: dict | None = None, overrides=()) -> DTConfig:
 
 
 def _require_transformers():
-    try:
-        import transformers  # noqa: F401
-    except ImportError as err:
-        raise ImportError("the DT baseline needs `transformers` (TorchRL's DTActor is GPT-2): "
-                          "pip install 'torchrl_lpt[dt]'  (or pip install 'transformers>=4.40')") from err
+    require("transformers", "dt", "the DT baseline (TorchRL's DTActor is GPT-2)")
 
 
 class DTNet(nn.Module):

@@ -1,6 +1,8 @@
 """Connect Four, in one place: the batched TorchRL env against ESPER's opponent (:mod:`.env`), the
 bitboard solver (:mod:`.solver`, numba) and the data-collection policies (:mod:`.policies`).
-docs/connect_four.md has the rules, the opponent and the dataset.
+docs/connect_four.md has the rules, the opponent and the dataset. It is the ``[connect-four]`` extra
+(``pip install "torchrl_lpt[connect-four]"``: numba); without it, importing it raises an ``ImportError``
+naming the extra.
 
 The env's names are importable from here (``from torchrl_lpt.envs.connect_four import ConnectFourEnv``).
 """

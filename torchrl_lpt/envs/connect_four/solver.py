@@ -42,8 +42,12 @@ import warnings
 import weakref
 from typing import Iterable, Sequence
 
-import numba
 import numpy as np
+
+from ..._extras import require
+
+# no pure-Python path: the search is only fast enough compiled (an opening solve takes minutes in numba)
+numba = require("numba", "connect-four", "Connect Four (its solver is compiled with numba)")
 
 WIDTH = 7
 HEIGHT = 6
