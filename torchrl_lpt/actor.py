@@ -14,6 +14,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS, eval_mode, infer_plan
 from .modules.cache import TrajectoryKVCache
 from .modules.wiring import latent_key, single_in_key
+from .rolling import RollingWindow, discrete_action, with_newest, window_timesteps
 
 __all__ = ["LPTActor"]
 
@@ -157,6 +158,7 @@ class LPTActor(TensorDictModuleBase):
             self.state_keys = STATE_KEYS
         else:
             self.state_keys = STATE_KEYS + (KV_KEYS if self.kv_cache_in_rollout else (EPISODE_KEY,))
+        self._window = RollingWindow("LPTActor", self.state_specs(), windows=("lpt_obs", "lpt_action"), step="lpt_step")
         self._rows = None  # the actor-held KV cache: (kv [N, ...], zkv [N, ...], episode id [N], its step [N])
         self._episodes = itertools.count(secrets.randbits(40) << 20)  # ids unlikely to clash across actors
         self._keys = dict(observation=observation_key, action=action_key, action_mask=action_mask_key,
@@ -210,9 +212,7 @@ class LPTActor(TensorDictModuleBase):
 
     def make_tensordict_primer(self):
         """The ``TensorDictPrimer`` that registers (and zeroes at reset) the actor's per-env state."""
-        from torchrl.envs import TensorDictPrimer
-
-        return TensorDictPrimer(self.state_specs(), expand_specs=True)
+        return self._window.primer()
 
     # ------------------------------------------------------------------
     def plan(self, n: int, y: torch.Tensor | None = None, device=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -248,30 +248,18 @@ class LPTActor(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.is_init_key not in tensordict.keys(True):
-            raise KeyError(f"LPTActor needs {self.is_init_key!r}: append torchrl.envs.InitTracker() to the env "
-                           "(and actor.make_tensordict_primer() for its per-env state)")
         modules = (self.prior, self.trajectory_generator, self.return_head)
         with eval_mode(*modules):  # acting is inference: no dropout, whatever the loss left the modules in
             return self._act(tensordict)
 
     def _act(self, tensordict: TensorDictBase) -> TensorDictBase:
-        batch_shape = tensordict.batch_size
-        td = tensordict.reshape(-1) if len(batch_shape) != 1 else tensordict
-        obs = td.get(self.observation_key).float()
-        N, device = obs.shape[0], obs.device
         gen = self.generator
-        if obs.shape[-1] != gen.obs_dim:
-            raise ValueError(f"LPTActor: {self.observation_key!r} has {obs.shape[-1]} features, the model was "
-                             f"trained on {gen.obs_dim}")
-        state = {k: td.get(k, None) for k in self.state_keys}
+        td, obs, is_init, state = self._window.begin(tensordict, observation_key=self.observation_key,
+                                                     obs_dim=gen.obs_dim, is_init_key=self.is_init_key)
+        N, device = obs.shape[0], obs.device
         in_td_cache = self.kv_cache is not None and self.kv_cache_in_rollout
-        derive_zkv = in_td_cache and state["lpt_zkv"] is None  # a state given without it
-        if any(v is None for v in state.values()):
-            for key, spec in self.state_specs().items():
-                if state[key] is None:
-                    state[key] = spec.zero((N,)).to(device)
-        is_init = td.get(self.is_init_key).reshape(N).bool()
+        derive_zkv = in_td_cache and td.get("lpt_zkv", None) is None  # a state given without it
+        # (windows and step counters of the envs with is_init are zeroed already)
         # the plan is passed on to "next" as a copy: root and next never share a tensor
         z0, z = state["lpt_z0"].clone(), state["lpt_z"].clone()
         past_obs, past_act, step = state["lpt_obs"], state["lpt_action"], state["lpt_step"]
@@ -283,11 +271,9 @@ class LPTActor(TensorDictModuleBase):
             kv, zkv, held, held_step = self._held_rows(N, device)
             episode = state[EPISODE_KEY].reshape(N).clone()
         if is_init.any():
-            past_obs, past_act, step = past_obs.clone(), past_act.clone(), step.clone()  # the input keeps its state
             idx = is_init.nonzero().squeeze(-1)
             new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device)
             z0[idx], z[idx] = new_z0, new_z
-            past_obs[idx], past_act[idx], step[idx] = 0.0, 0.0, 0
             if zkv is not None:
                 zkv[idx] = self.kv_cache.latent_kv(new_z)
             if episode is not None:
@@ -323,12 +309,7 @@ class LPTActor(TensorDictModuleBase):
         action = self._select(pred, td.get(self.action_mask_key, None))
 
         td.set(self.action_key, action)
-        new_state = {
-            "lpt_z0": z0, "lpt_z": z,
-            "lpt_obs": torch.cat([past_obs, obs[:, None]], 1)[:, 1:],
-            "lpt_action": torch.cat([past_act, action[:, None]], 1)[:, 1:],
-            "lpt_step": step + 1,
-        }
+        new_state = {"lpt_z0": z0, "lpt_z": z, **self._window.advance(state, {"lpt_obs": obs, "lpt_action": action})}
         if in_td_cache:
             new_state["lpt_kv"], new_state["lpt_zkv"] = new_kv, zkv
         elif episode is not None:
@@ -336,11 +317,7 @@ class LPTActor(TensorDictModuleBase):
                 held = torch.where(stray, torch.full_like(held, -1), held)
             self._rows = (new_kv, zkv, held, step.reshape(N) + 1)
             new_state[EPISODE_KEY] = episode.reshape(N, 1)
-        for key, value in new_state.items():
-            td.set(("next", key), value)
-        if len(batch_shape) != 1:
-            tensordict.update(td.reshape(batch_shape))
-        return tensordict
+        return self._window.end(tensordict, td, new_state)
 
     def _held_rows(self, N: int, device):
         """The actor-held cache for ``N`` envs: ``(kv, zkv, episode id, step)`` per row; fresh rows hold none."""
@@ -356,10 +333,9 @@ class LPTActor(TensorDictModuleBase):
     def _window_action(self, obs, past_obs, past_act, step, z) -> torch.Tensor:
         """The prediction from the window of the last ``K`` steps, left-padded at the episode start: ``[N, act]``."""
         N, device, gen = obs.shape[0], obs.device, self.generator
-        obs_win = torch.cat([past_obs, obs[:, None]], 1)
-        act_win = torch.cat([past_act, torch.zeros(N, 1, gen.action_dim, device=device)], 1)
-        K = obs_win.shape[1]
-        timestep = step.reshape(N, 1) - (K - 1) + torch.arange(K, device=device)  # [N, K]
+        obs_win = with_newest(past_obs, obs)  # [N, K, obs]
+        act_win = with_newest(past_act, torch.zeros(N, gen.action_dim, device=device))  # this step's: unknown
+        timestep = window_timesteps(step, obs_win.shape[1])  # [N, K]
         valid = timestep >= 0
         return gen(obs_win, act_win, z, timestep=timestep.clamp_min(0), valid=valid)[:, -1]
 
@@ -371,7 +347,4 @@ class LPTActor(TensorDictModuleBase):
                 return pred
             action = pred + gen.action_std * torch.randn_like(pred)
             return torch.maximum(torch.minimum(action, gen.action_high), gen.action_low) if gen.squash else action
-        if action_mask is not None:
-            pred = pred.masked_fill(~action_mask.reshape(pred.shape).bool(), float("-inf"))
-        idx = torch.distributions.Categorical(logits=pred).sample() if sample else pred.argmax(-1)
-        return torch.nn.functional.one_hot(idx, gen.action_dim).to(pred.dtype)
+        return discrete_action(pred, action_mask, sample)

@@ -1,12 +1,13 @@
-"""Parts the baselines share: config overrides, observation normalisation, MLPs, dataset checks."""
+"""Parts the baselines share: config overrides, observation normalisation, MLPs, dataset checks, the training loop."""
 from __future__ import annotations
 
 from dataclasses import fields
+from typing import Callable
 
 import torch
 from torch import nn
 
-__all__ = ["config_from", "ObsNormalizer", "mlp", "require_continuous", "check_steps", "LossLog"]
+__all__ = ["config_from", "ObsNormalizer", "mlp", "require_continuous", "check_steps", "LossLog", "run_steps"]
 
 
 def config_from(cls, base: dict | None = None, overrides=()):
@@ -71,25 +72,68 @@ def check_steps(steps) -> int:
 
 
 class LossLog:
-    """Running mean of a training loss, written every ``log_every`` steps (and at the last) to
-    ``history`` (``{"step", key}`` rows), the TorchRL ``logger`` and the tqdm ``bar``.
+    """Running means of training terms, written every ``log_every`` steps (and at the last) to
+    ``history`` (``{"step", key: mean}`` rows), the TorchRL ``logger`` and the tqdm ``bar``'s postfix.
 
-    The loss is accumulated as a detached tensor: one host sync per log row, not per step.
+    Terms are accumulated as detached float64 tensors: one host sync per log row, not per step.
+
+    Args:
+        postfix: bar label -> the term it shows (e.g. ``{"loss": "train/dt_loss"}``), formatted ``fmt``.
     """
 
-    def __init__(self, key: str, total: int, log_every: int, bar, logger=None):
-        self.key, self.total, self.log_every, self.bar, self.logger = key, total, log_every, bar, logger
+    def __init__(self, total: int, log_every: int, bar, logger=None, *, postfix: dict, fmt: str = ".4f"):
+        self.total, self.log_every, self.bar, self.logger = total, log_every, bar, logger
+        self.postfix, self.fmt = postfix, fmt
         self.history: list[dict] = []
-        self._sum, self._n = 0.0, 0
+        self._sums: dict = {}
+        self._n = 0
 
-    def add(self, step: int, loss: torch.Tensor) -> None:
-        """Record the loss of 0-based ``step``."""
-        self._sum, self._n = self._sum + loss.detach(), self._n + 1
+    def add(self, step: int, terms: dict) -> None:
+        """Record the terms (``key -> scalar tensor``) of 0-based ``step``."""
+        for key, value in terms.items():
+            self._sums[key] = self._sums.get(key, 0.0) + value.detach().double()
+        self._n += 1
         done = step + 1
         if done % self.log_every == 0 or done == self.total:
-            mean = float(self._sum) / self._n
-            self.history.append({"step": done, self.key: mean})
+            row = {"step": done, **{key: float(total) / self._n for key, total in self._sums.items()}}
+            self.history.append(row)
             if self.logger is not None:
-                self.logger.log_scalar(self.key, mean, step=done)
-            self.bar.set_postfix(loss=f"{mean:.4f}")
-            self._sum, self._n = 0.0, 0
+                for key, value in row.items():
+                    if key != "step":
+                        self.logger.log_scalar(key, value, step=done)
+            self.bar.set_postfix({label: f"{row.get(key, float('nan')):{self.fmt}}"
+                                  for label, key in self.postfix.items()})
+            self._sums, self._n = {}, 0
+
+
+def run_steps(name: str, total: int, step_loss: Callable[[int], tuple], optimizer: torch.optim.Optimizer,
+              module: nn.Module, *, postfix: dict, fmt: str = ".4f", grad_clip: float | None = None,
+              scheduler=None, after_step: Callable[[], None] | None = None, logger=None, log_every: int = 100,
+              progress: bool = True) -> list[dict]:
+    """The training loop every baseline shares (BC, DT, CQL, IQL); returns the history (:class:`LossLog`).
+
+    Each of the ``total`` steps: ``loss, terms = step_loss(step)`` (the batch is drawn there), a
+    gradient step on ``loss`` (``module``'s gradient norm clipped to ``grad_clip`` if given), the
+    ``scheduler`` step, ``after_step()`` (e.g. a target-network update), and the ``terms`` logged.
+    ``module`` is in train mode during the loop, in eval mode after.
+    """
+    from tqdm.auto import tqdm
+
+    bar = tqdm(range(total), desc=name, disable=not progress, smoothing=0.05)
+    log = LossLog(total, log_every, bar, logger, postfix=postfix, fmt=fmt)
+    module.train()
+    for step in bar:
+        loss, terms = step_loss(step)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if grad_clip is not None:
+            nn.utils.clip_grad_norm_(module.parameters(), grad_clip)
+        optimizer.step()
+        if scheduler is not None:
+            scheduler.step()
+        if after_step is not None:
+            after_step()
+        log.add(step, terms)
+    bar.close()
+    module.eval()
+    return log.history

@@ -14,7 +14,7 @@ from tensordict import TensorDict
 from tensordict.nn import InteractionType, TensorDictModule
 from torch import nn
 
-from ._common import ObsNormalizer, check_steps, mlp, require_continuous
+from ._common import ObsNormalizer, check_steps, mlp, require_continuous, run_steps
 
 __all__ = ["make_actor", "make_qvalue", "make_value", "offline_transitions", "OfflineRLResult", "fit"]
 
@@ -140,45 +140,26 @@ class OfflineRLResult:
 def fit(name: str, loss_module, param_groups: list[dict], transitions: TensorDict, cfg, *,
         total_loss: Callable[[TensorDict, int], torch.Tensor], steps: int | None, seed: int, logger, log_every: int,
         progress: bool) -> list:
-    """The shared loop: uniform batches of transitions, one Adam step on ``total_loss``, Polyak target update.
+    """CQL's and IQL's loop (:func:`~torchrl_lpt.baselines._common.run_steps`): uniform batches of transitions,
+    one Adam step on ``total_loss``, then a Polyak update of the target networks.
 
     ``total_loss(loss_td, step)`` sums the loss module's terms for that step;
     every ``loss_*`` term (and ``alpha``, where present) is logged, averaged over
     ``log_every`` steps. Returns the history.
     """
     from torchrl.objectives import SoftUpdate
-    from tqdm.auto import tqdm
 
     total = check_steps(cfg.train_steps if steps is None else steps)
     gen = torch.Generator().manual_seed(seed)
     optimizer = torch.optim.Adam(param_groups)
     updater = SoftUpdate(loss_module, tau=cfg.tau)
     n = transitions.shape[0]
-    history, sums, count = [], {}, 0
-    bar = tqdm(range(total), desc=name, disable=not progress, smoothing=0.05)
-    loss_module.train()
-    for step in bar:
-        batch = transitions[torch.randint(0, n, (cfg.batch_size,), generator=gen)]
-        out = loss_module(batch)
-        loss = total_loss(out, step)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        updater.step()
-        for key, value in out.items():
-            if key.startswith("loss_") or key == "alpha":
-                sums[key] = sums.get(key, 0.0) + float(value.detach())
-        count += 1
-        if (step + 1) % log_every == 0 or step + 1 == total:
-            row = {"step": step + 1, **{f"train/{k}": v / count for k, v in sums.items()}}
-            history.append(row)
-            if logger is not None:
-                for k, v in row.items():
-                    if k != "step":
-                        logger.log_scalar(k, v, step=step + 1)
-            bar.set_postfix(q=f"{row.get('train/loss_qvalue', float('nan')):.3g}",
-                            actor=f"{row.get('train/loss_actor', float('nan')):.3g}")
-            sums, count = {}, 0
-    bar.close()
-    loss_module.eval()
-    return history
+
+    def step_loss(step):
+        out = loss_module(transitions[torch.randint(0, n, (cfg.batch_size,), generator=gen)])
+        terms = {f"train/{k}": v for k, v in out.items() if k.startswith("loss_") or k == "alpha"}
+        return total_loss(out, step), terms
+
+    return run_steps(name, total, step_loss, optimizer, loss_module, after_step=updater.step,
+                     postfix={"q": "train/loss_qvalue", "actor": "train/loss_actor"}, fmt=".3g", logger=logger,
+                     log_every=log_every, progress=progress)

@@ -29,7 +29,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from ._common import LossLog, ObsNormalizer, check_steps, config_from, mlp, require_continuous
+from ..rolling import discrete_action
+from ._common import ObsNormalizer, check_steps, config_from, mlp, require_continuous, run_steps
 
 __all__ = ["BCConfig", "bc_config", "BCNet", "BCPolicy", "BCResult", "top_fraction_trajectories", "train_bc"]
 
@@ -97,10 +98,7 @@ class BCPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = self.net(tensordict.get("observation").float())
         if self.net.discrete:
-            mask = tensordict.get(self.action_mask_key, None)
-            if mask is not None:
-                out = out.masked_fill(~mask.reshape(out.shape).bool(), float("-inf"))
-            out = nn.functional.one_hot(out.argmax(-1), out.shape[-1]).float()
+            out = discrete_action(out, tensordict.get(self.action_mask_key, None), sample=False)
         tensordict.set("action", out)
         return tensordict
 
@@ -166,8 +164,6 @@ def train_bc(dataset, cfg: BCConfig | None = None, *, steps: int | None = None, 
     valid steps of the kept trajectories; Adam. Returns a :class:`BCResult` whose
     ``policy()`` :func:`~torchrl_lpt.eval.evaluate` runs.
     """
-    from tqdm.auto import tqdm
-
     cfg = cfg or BCConfig()
     total = check_steps(cfg.train_steps if steps is None else steps)
     discrete = bool(dataset.discrete)
@@ -181,19 +177,15 @@ def train_bc(dataset, cfg: BCConfig | None = None, *, steps: int | None = None, 
     net = BCNet(dataset.obs_dim, dataset.action_dim, cfg, obs_loc=dataset.obs_loc, obs_scale=dataset.obs_scale,
                 discrete=discrete)
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    t0 = time.perf_counter()
-    name = "BC" if cfg.top_fraction == 1.0 else f"{cfg.top_fraction:.0%}BC"
-    bar = tqdm(range(total), desc=name, disable=not progress, smoothing=0.05)
-    log = LossLog("train/bc_loss", total, log_every, bar, logger)
-    net.train()
-    for step in bar:
+
+    def step_loss(step):
         idx = torch.randint(0, n, (cfg.batch_size,), generator=gen)
         loss = bc_loss(net, {k: v[idx] for k, v in steps_data.items()})
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        log.add(step, loss)
-    bar.close()
-    net.eval()
-    return BCResult(net=net, cfg=cfg, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, history=log.history,
+        return loss, {"train/bc_loss": loss}
+
+    t0 = time.perf_counter()
+    name = "BC" if cfg.top_fraction == 1.0 else f"{cfg.top_fraction:.0%}BC"
+    history = run_steps(name, total, step_loss, optimizer, net, postfix={"loss": "train/bc_loss"}, logger=logger,
+                        log_every=log_every, progress=progress)
+    return BCResult(net=net, cfg=cfg, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, history=history,
                     wall_time=time.perf_counter() - t0, n_traj_used=len(traj))

@@ -32,8 +32,8 @@ Training samples windows of ``K`` steps ending at a step drawn uniformly over th
 dataset's steps; windows reaching before the episode start are left-padded with
 zeros (observation, action and return-to-go), and padded steps carry no loss.
 :class:`DTPolicy` acts with the same left-padded window, kept per env in the
-tensordict (``TensorDictPrimer`` + ``InitTracker``), like :class:`~torchrl_lpt.actor.LPTActor`,
-so both run in the same :func:`~torchrl_lpt.eval.evaluate`. TorchRL's env-side
+tensordict (``TensorDictPrimer`` + ``InitTracker``) by the same :class:`~torchrl_lpt.rolling.RollingWindow`
+as :class:`~torchrl_lpt.actor.LPTActor`, so both run in the same :func:`~torchrl_lpt.eval.evaluate`. TorchRL's env-side
 ``CatFrames`` recipe is not used because it would re-build the window on the env
 and give a second code path for the evaluation.
 """
@@ -50,7 +50,8 @@ from torch import nn
 from torchrl.data import Unbounded
 
 from .._extras import require
-from ._common import LossLog, check_steps, config_from
+from ..rolling import RollingWindow, discrete_action, window_timesteps, with_newest
+from ._common import check_steps, config_from, run_steps
 
 __all__ = ["DTConfig", "dt_config", "DTNet", "make_dt_actor", "sample_windows", "discrete_dt_loss", "DTPolicy", "DTResult",
            "train_dt"]
@@ -233,6 +234,8 @@ class DTPolicy(TensorDictModuleBase):
         self.target_return = float(target_return)
         self.decrement = bool(decrement)
         self.K, self.obs_dim, self.action_dim = context_length, obs_dim, action_dim
+        self._window = RollingWindow("DTPolicy", self.state_specs(), windows=("dt_obs", "dt_action", "dt_rtg"),
+                                     step="dt_step")
         self.in_keys = ["observation", "is_init", *self.STATE_KEYS, *([self.RTG_KEY] if self.decrement else [])]
         self.out_keys = ["action", *[("next", k) for k in self.STATE_KEYS]]
 
@@ -250,9 +253,9 @@ class DTPolicy(TensorDictModuleBase):
         cannot do that itself because the reward arrives after it has acted and
         ``step_mdp`` drops it from the next step's input.
         """
-        from torchrl.envs import Compose, TargetReturn, TensorDictPrimer
+        from torchrl.envs import Compose, TargetReturn
 
-        primer = TensorDictPrimer(self.state_specs(), expand_specs=True)
+        primer = self._window.primer()
         if not self.decrement:
             return primer
         return Compose(primer, TargetReturn(self.target_return, mode="reduce", in_keys=["reward"],
@@ -260,25 +263,9 @@ class DTPolicy(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if "is_init" not in tensordict.keys():
-            raise KeyError("DTPolicy needs 'is_init': append torchrl.envs.InitTracker() to the env")
-        batch_shape = tensordict.batch_size
-        td = tensordict.reshape(-1) if len(batch_shape) != 1 else tensordict
-        obs = td.get("observation").float()
+        td, obs, _, state = self._window.begin(tensordict, observation_key="observation", obs_dim=self.obs_dim)
         N = obs.shape[0]
-        if obs.shape[-1] != self.obs_dim:
-            raise ValueError(f"DTPolicy: 'observation' has {obs.shape[-1]} features, the model was trained on "
-                             f"{self.obs_dim}")
-        state = {}
-        for key, spec in self.state_specs().items():
-            value = td.get(key, None)
-            state[key] = spec.zero((N,)).to(obs.device) if value is None else value.clone()
-        reset = td.get("is_init").reshape(N).bool()  # a new episode: forget the window
-        for value in state.values():
-            value[reset] = 0
-        step = state["dt_step"].reshape(N, 1)
-        obs_win = torch.cat([state["dt_obs"], obs[:, None]], 1)  # [N, K, obs]
-        valid = (step - (self.K - 1) + torch.arange(self.K)) >= 0  # [N, K]
+        valid = window_timesteps(state["dt_step"], self.K) >= 0  # [N, K]
         if self.decrement:
             if self.RTG_KEY not in td.keys():
                 raise KeyError(f"DTPolicy(decrement=True) needs {self.RTG_KEY!r}: append the policy's "
@@ -286,31 +273,16 @@ class DTPolicy(TensorDictModuleBase):
             current = td.get(self.RTG_KEY).reshape(N, 1).float()
         else:
             current = torch.full((N, 1), self.target_return)
-        rtg_win = torch.cat([state["dt_rtg"], current[:, None]], 1)  # [N, K, 1]
-        rtg = rtg_win * valid[..., None]
-        out = self.wrapper(TensorDict({"observation": obs_win, "action": state["dt_action"], "return_to_go": rtg},
-                                      batch_size=[N]))
-        if self.discrete:
-            logits = out.get("logits")  # [N, n_actions], last step of the window
-            mask = td.get(self.action_mask_key, None)
-            if mask is not None:
-                mask = mask.reshape(logits.shape).bool()
-                logits = logits.masked_fill(~mask, float("-inf"))
-            if self.sample:
-                index = torch.distributions.Categorical(logits=logits).sample()
-            else:
-                index = logits.argmax(-1)
-            action = torch.nn.functional.one_hot(index, self.action_dim).to(obs.dtype)
+        rtg = with_newest(state["dt_rtg"], current) * valid[..., None]  # [N, K, 1]
+        out = self.wrapper(TensorDict({"observation": with_newest(state["dt_obs"], obs), "action": state["dt_action"],
+                                       "return_to_go": rtg}, batch_size=[N]))
+        if self.discrete:  # logits [N, n_actions] of the window's last step
+            action = discrete_action(out.get("logits"), td.get(self.action_mask_key, None), self.sample).to(obs.dtype)
         else:
             action = out.get("action")
         td.set("action", action)
-        td.set(("next", "dt_obs"), obs_win[:, 1:])
-        td.set(("next", "dt_action"), torch.cat([state["dt_action"][:, 1:], action[:, None]], 1))
-        td.set(("next", "dt_rtg"), rtg_win[:, 1:])
-        td.set(("next", "dt_step"), state["dt_step"] + 1)
-        if len(batch_shape) != 1:
-            tensordict.update(td.reshape(batch_shape))
-        return tensordict
+        newest = {"dt_obs": obs, "dt_action": action, "dt_rtg": current}
+        return self._window.end(tensordict, td, self._window.advance(state, newest))
 
 
 @dataclass
@@ -352,7 +324,6 @@ def train_dt(dataset, cfg: DTConfig | None = None, *, steps: int | None = None, 
     ``cfg.conditioning="rtg"`` reads the dataset's step rewards (``dataset.returns_to_go()``).
     """
     from torchrl.objectives import DTLoss
-    from tqdm.auto import tqdm
 
     cfg = cfg or DTConfig()
     discrete = bool(dataset.discrete)
@@ -367,11 +338,8 @@ def train_dt(dataset, cfg: DTConfig | None = None, *, steps: int | None = None, 
     optimizer = torch.optim.AdamW(loss_module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     warmup = max(int(cfg.warmup_ratio * total), 1)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: min((s + 1) / warmup, 1.0))
-    t0 = time.perf_counter()
-    loss_module.train()
-    bar = tqdm(range(total), desc="DT", disable=not progress, smoothing=0.05)
-    log = LossLog("train/dt_loss", total, log_every, bar, logger)
-    for step in bar:
+
+    def step_loss(step):
         batch = sample_windows(dataset, cfg.batch_size, cfg.context_length, return_to_go=rtg_table)
         if discrete:
             loss = discrete_dt_loss(actor, batch)
@@ -379,13 +347,12 @@ def train_dt(dataset, cfg: DTConfig | None = None, *, steps: int | None = None, 
             per_elem = loss_module(batch)["loss"]  # [B, K, act_dim]
             mask = batch["mask"][..., None].expand_as(per_elem).float()
             loss = (per_elem * mask).sum() / mask.sum().clamp_min(1)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(loss_module.parameters(), cfg.grad_clip)
-        optimizer.step()
-        scheduler.step()
-        log.add(step, loss)
-    bar.close()
+        return loss, {"train/dt_loss": loss}
+
+    t0 = time.perf_counter()
+    history = run_steps("DT", total, step_loss, optimizer, loss_module, postfix={"loss": "train/dt_loss"},
+                        grad_clip=cfg.grad_clip, scheduler=scheduler, logger=logger, log_every=log_every,
+                        progress=progress)
     actor.eval()
-    return DTResult(actor=actor, cfg=cfg, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, history=log.history,
+    return DTResult(actor=actor, cfg=cfg, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, history=history,
                     wall_time=time.perf_counter() - t0, discrete=discrete, reward_mode=dataset.reward_mode)
