@@ -27,7 +27,7 @@ def main(argv=None):
 
     from torchrl_lpt.baselines.dt import DTConfig, train_dt
     from torchrl_lpt.data import TrajectoryDataset
-    from torchrl_lpt.data.sources import Episode
+    from torchrl_lpt.data import Episode
     from torchrl_lpt.envs.pointmaze import make_pointmaze_torchrl_env
     from torchrl_lpt.eval import keep_num_threads
 

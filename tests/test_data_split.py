@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torchrl_lpt.data import TrajectoryDataset
-from torchrl_lpt.data.sources import Episode
+from torchrl_lpt.data import Episode
 
 
 def dataset(n=20):

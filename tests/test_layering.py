@@ -135,6 +135,21 @@ def test_the_old_paths_are_aliases():
 
     assert GENERATORS is generators.GENERATORS and get_generator is generators.get_generator
     assert maze2d is generators.maze2d
+    from torchrl_lpt.data import Episode, minari_io, readers, sources
+
+    assert sources.Episode is Episode and sources.episodes_from_ted is readers.episodes_from_ted
+    assert minari_io.load_minari_dataset is readers.minari.load_minari_dataset
+    assert minari_io.dataset_summary is readers.dataset_summary
+
+
+def test_the_readers_sit_below_the_dataset():
+    """A reader yields Episodes: it imports neither the dataset nor what is built on it (nor the old path)."""
+    readers = sorted((ROOT / "data" / "readers").glob("*.py"))
+    assert {p.stem for p in readers} >= {"minari", "ted", "hdf5"}
+    above = tuple(f"torchrl_lpt.data.{m}" for m in ("trajectories", "sampling", "memmap", "sources", "references"))
+    for path in readers:
+        for target in _imports(path, _module_name(path)):
+            assert not target.startswith(above), f"{path.name} imports {target}"
 
 
 def test_the_benchmarks_share_common_and_never_import_each_other():

@@ -15,6 +15,7 @@ import json
 import sys
 
 from . import minari_io
+from .readers.minari import dataset_summary, format_summary
 from ..generators import GENERATORS, get_generator
 
 
@@ -54,17 +55,17 @@ def _generate(args) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     dataset_id = path.relative_to(minari_io.resolve_root(args.root)).as_posix()
-    print(minari_io.format_summary(minari_io.dataset_summary(dataset_id, args.root)))
+    print(format_summary(dataset_summary(dataset_id, args.root)))
     return 0
 
 
 def _info(args) -> int:
     try:
-        summary = minari_io.dataset_summary(args.dataset_id, args.root)
+        summary = dataset_summary(args.dataset_id, args.root)
     except (FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(minari_io.format_summary(summary))
+    print(format_summary(summary))
     if summary["generator"]:
         print("  generator settings: " + json.dumps(summary["generator"], default=str))
     return 0

@@ -33,10 +33,11 @@ from gymnasium import spaces
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage
 
-from . import minari_io
+from .minari_io import refuse_all_zero
 from .references import lpt_return_scale
-from .sources import Episode, iter_minari_episodes
-from .trajectories import MIN_STD, TrajectoryDataset, check_episode, pad_episodes
+from .episode import Episode, check_episode
+from .readers.minari import iter_minari_episodes, load_minari_dataset
+from .trajectories import MIN_STD, TrajectoryDataset, pad_episodes
 
 __all__ = ["save_memmap", "write_memmap", "load_memmap", "minari_to_memmap", "json_value"]
 
@@ -129,7 +130,7 @@ def write_memmap(path, episodes: Callable[[], Iterable[Episode]] | Sequence[Epis
     if not n:
         raise ValueError(f"{source}: no trajectories (empty dataset)")
     if not nonzero:
-        minari_io.refuse_all_zero(source, [np.zeros(1)])
+        refuse_all_zero(source, [np.zeros(1)])
     std = np.sqrt(m2 / count)
     obs_loc = torch.from_numpy(mean).float()
     obs_scale = torch.where(torch.from_numpy(std) < MIN_STD, torch.ones(len(std), dtype=torch.float64),
@@ -167,7 +168,7 @@ def write_memmap(path, episodes: Callable[[], Iterable[Episode]] | Sequence[Epis
 def minari_to_memmap(dataset_id: str, path, root=None, *, chunk: int = 256, **kwargs) -> Path:
     """Stream a local Minari dataset into a memmap dataset folder (the episodes are read from its files
     ``chunk`` at a time, twice); ``**kwargs`` as :func:`write_memmap`. Read it with :func:`load_memmap`."""
-    dataset = minari_io.load_minari_dataset(dataset_id, root)
+    dataset = load_minari_dataset(dataset_id, root)
     space = dataset.action_space
     n_actions = int(space.n) if isinstance(space, spaces.Discrete) else None
     raw = dataset.storage.metadata

@@ -1,4 +1,7 @@
-"""Minari datasets on disk: atomic writing, loading from a local root, summaries.
+"""Minari datasets on disk: the root, the paths, the metadata, and the atomic writer.
+
+Reading (:func:`~torchrl_lpt.data.readers.minari.load_minari_dataset`, the episodes, the summaries) is
+:mod:`torchrl_lpt.data.readers.minari`; its names stay importable from here too.
 
 The Minari root is ``root`` when given, else ``$MINARI_DATASETS_PATH``, else
 Minari's default ``~/.minari/datasets``. A dataset ``namespace/name-vN`` lives
@@ -32,13 +35,10 @@ __all__ = [
     "list_datasets",
     "closest",
     "missing_dataset_error",
-    "load_minari_dataset",
     "write_minari_dataset",
     "read_metadata",
     "refuse_all_zero",
-    "dataset_summary",
     "describe",
-    "format_summary",
 ]
 
 _NAMESPACE_FILE = "namespace_metadata.json"
@@ -126,25 +126,6 @@ def missing_dataset_error(dataset_id: str, root=None) -> FileNotFoundError:
     )
 
 
-def load_minari_dataset(dataset_id: str, root=None, download: bool = False):
-    """Open a Minari dataset from the local root (downloading it first if asked).
-
-    Raises:
-        FileNotFoundError: the dataset is not under the root (and ``download`` is
-            False); the message lists the datasets that are, the generators, and the
-            closest of those names (:func:`missing_dataset_error`).
-    """
-    import minari
-
-    with minari_root(root) as path:
-        if not dataset_exists(dataset_id, path):
-            if not download:
-                raise missing_dataset_error(dataset_id, path)
-            dataset_path(dataset_id, path)  # a malformed id fails here, not inside Minari's downloader
-            minari.download_dataset(dataset_id)
-        return minari.load_dataset(dataset_id)
-
-
 def read_metadata(dataset_id: str, root=None) -> dict:
     """The raw ``metadata.json`` of a stored dataset (no episode is read)."""
     return json.loads((dataset_path(dataset_id, root) / "data" / "metadata.json").read_text())
@@ -171,7 +152,7 @@ def _leaves(x) -> list:
 
 def _check_buffer(i: int, ep: Mapping) -> int:
     """Validate one episode buffer of the writer (Minari layout: observations ``[T+1]``, the rest ``[T]``,
-    a done flag at the end), return its length ``T``. :func:`~torchrl_lpt.data.trajectories.check_episode`
+    a done flag at the end), return its length ``T``. :func:`~torchrl_lpt.data.episode.check_episode`
     checks the read side (an :class:`Episode`)."""
     missing = [k for k in ("observations", "actions", "rewards", "terminations", "truncations") if k not in ep]
     if missing:
@@ -301,58 +282,20 @@ def write_minari_dataset(
     return final
 
 
-def dataset_summary(dataset_id: str, root=None) -> dict:
-    """Size, trajectory count and return / length statistics of a stored dataset.
-
-    Returns:
-        dict with ``dataset_id``, ``path``, ``total_steps``, ``total_episodes``,
-        ``size_mb``, ``return`` and ``length`` (each ``mean``, ``std``, ``min``,
-        ``max``), ``ref_min_score`` / ``ref_max_score`` (None if absent) and our
-        generator settings under ``generator`` (None if absent).
-    """
-    dataset = load_minari_dataset(dataset_id, root)
-    rewards = _episode_rewards(dataset)
-    returns, lengths = [float(np.sum(r)) for r in rewards], [len(r) for r in rewards]
-    meta = dataset.storage.metadata
-    return {
-        "dataset_id": dataset_id,
-        "path": str(dataset.storage.data_path.parent),
-        "total_steps": int(dataset.total_steps),
-        "total_episodes": int(dataset.total_episodes),
-        "size_mb": float(dataset.storage.get_size()),
-        "return": describe(returns),
-        "length": describe(lengths),
-        "ref_min_score": meta.get("ref_min_score"),
-        "ref_max_score": meta.get("ref_max_score"),
-        "generator": meta.get("torchrl_lpt"),
-    }
-
-
-def _episode_rewards(dataset) -> list[np.ndarray]:
-    """The ``[T]`` rewards of every episode, without decoding observations where the format allows."""
-    if dataset.storage.metadata.get("data_format") != "hdf5":
-        return [ep.rewards for ep in dataset.iterate_episodes()]
-    import h5py
-
-    with h5py.File(dataset.storage.data_path / "main_data.hdf5", "r") as f:
-        return [f[f"episode_{i}"]["rewards"][()] for i in dataset.episode_indices]
-
-
 def describe(values) -> dict:
     """``mean``, ``std``, ``min``, ``max`` of a sequence of numbers."""
     v = np.asarray(values, dtype=np.float64)
     return {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max())}
 
 
-def format_summary(summary: Mapping) -> str:
-    """Human-readable lines for :func:`dataset_summary`'s dict."""
-    r, n = summary["return"], summary["length"]
-    lines = [
-        f"{summary['dataset_id']}  ({summary['path']}, {summary['size_mb']:.1f} MB)",
-        f"  steps {summary['total_steps']:,}   trajectories {summary['total_episodes']:,}",
-        f"  return  mean {r['mean']:.2f}  std {r['std']:.2f}  min {r['min']:.2f}  max {r['max']:.2f}",
-        f"  length  mean {n['mean']:.1f}  std {n['std']:.1f}  min {n['min']:.0f}  max {n['max']:.0f}",
-    ]
-    if summary.get("ref_min_score") is not None:
-        lines.append(f"  reference scores  ref_min {summary['ref_min_score']:.2f}  ref_max {summary['ref_max_score']:.2f}")
-    return "\n".join(lines)
+# The reading side moved to readers/minari.py; these old names stay importable from here, loaded on first
+# use (readers.minari imports this module, so a plain import would be a cycle).
+_MOVED = {"load_minari_dataset", "dataset_summary", "format_summary"}
+
+
+def __getattr__(name: str):
+    if name in _MOVED:
+        from .readers import minari
+
+        return getattr(minari, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

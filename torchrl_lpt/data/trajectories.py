@@ -10,12 +10,13 @@ from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
 
-from . import minari_io
+from .episode import Episode, check_episode
+from .minari_io import refuse_all_zero
+from .readers import DONE_KEYS, episodes_from_hdf5, episodes_from_minari, episodes_from_ted, load_minari_dataset
 from .references import d4rl_reference_scores, lpt_return_scale
 from .sampling import CropToLongest, LengthProportionalSampler
-from .sources import Episode, episodes_from_hdf5, episodes_from_minari, episodes_from_ted
 
-__all__ = ["TrajectoryDataset", "MIN_STD", "check_episode", "pad_episodes"]  # the last three: shared with data.memmap
+__all__ = ["TrajectoryDataset", "MIN_STD", "pad_episodes"]  # the last two: shared with data.memmap
 
 # A feature whose std is below this is constant in the data: it is centred, not scaled.
 MIN_STD = 1e-6
@@ -138,7 +139,7 @@ class TrajectoryDataset:
     def from_episodes(cls, episodes: Sequence[Episode], *, n_actions: int | None = None, source: str = "episodes",
                       return_loc: float = 0.0, return_scale: float | None = None,
                       metadata: dict | None = None) -> "TrajectoryDataset":
-        """Pad a list of :class:`~torchrl_lpt.data.sources.Episode`.
+        """Pad a list of :class:`~torchrl_lpt.data.episode.Episode`.
 
         Keyword Args:
             n_actions: number of discrete actions (None: continuous).
@@ -151,7 +152,7 @@ class TrajectoryDataset:
             raise ValueError(f"{source}: no trajectories (empty dataset)")
         for i, ep in enumerate(episodes):
             check_episode(ep, episodes[0], f"{source}: trajectory {i}")
-        minari_io.refuse_all_zero(source, [a for ep in episodes for a in (ep.observation, ep.action)])
+        refuse_all_zero(source, [a for ep in episodes for a in (ep.observation, ep.action)])
         metadata = {**(metadata or {}), "source": source}
         if return_scale is None:
             return_scale = metadata.get("return_scale") or lpt_return_scale(source) or 1.0
@@ -171,7 +172,7 @@ class TrajectoryDataset:
         The dataset's metadata (``ref_min_score`` / ``ref_max_score``, our
         generator's settings under ``"torchrl_lpt"``) lands in ``metadata``.
         """
-        dataset = minari_io.load_minari_dataset(dataset_id, root, download)
+        dataset = load_minari_dataset(dataset_id, root, download)
         episodes, n_actions = episodes_from_minari(dataset)
         raw = dataset.storage.metadata
         metadata = {k: v for k, v in raw.items() if k not in ("observation_space", "action_space", "torchrl_lpt")}
@@ -190,12 +191,10 @@ class TrajectoryDataset:
         Whole episodes become trajectory-return rows (``.data``, the keys of docs/contracts.md);
         LPT needs whole trajectories because ``y`` is the return of the whole trajectory and the
         posterior of ``z`` sums the likelihood of all its steps (docs/contracts.md).
-        See :func:`~torchrl_lpt.data.sources.episodes_from_ted` for the arguments
+        See :func:`~torchrl_lpt.data.readers.ted.episodes_from_ted` for the arguments
         (``traj_key``: the episode id, as ``SliceSampler`` names it; ``done_keys``);
         ``**kwargs`` go to :meth:`from_episodes`.
         """
-        from .sources import DONE_KEYS
-
         episodes, n_actions = episodes_from_ted(data, episode_key=episode_key, traj_key=traj_key,
                                                 observation_keys=observation_keys, action_key=action_key,
                                                 reward_key=reward_key, done_keys=DONE_KEYS if done_keys is None
@@ -394,30 +393,6 @@ class TrajectoryDataset:
             parts.append(TrajectoryDataset(data, n_actions=self.n_actions, return_loc=self.return_loc,
                                            return_scale=self.return_scale, metadata=self.metadata))
         return parts[0], parts[1]
-
-
-def check_episode(ep: Episode, first: Episode, where: str) -> None:
-    """Equal lengths within the episode, finite values, equal feature shapes across episodes."""
-    fields = [f for f in Episode.STEP_FIELDS if getattr(ep, f) is not None]
-    lengths = {f: len(getattr(ep, f)) for f in fields}
-    if len(set(lengths.values())) != 1 or not lengths["reward"]:
-        raise ValueError(f"{where} has mismatched or zero lengths {lengths}")
-    for f in ("observation", "action", "reward"):
-        # a NaN would otherwise surface as a "non-finite loss" at the first gradient step
-        bad = ~np.isfinite(np.asarray(getattr(ep, f), dtype=np.float64))
-        if bad.any():
-            step = int(np.argwhere(bad)[0][0])
-            raise ValueError(f"{where}: {f} has NaN/inf at step {step} (of {lengths[f]}); "
-                             "drop or repair such trajectories before building the dataset")
-    if (ep.action_mask is None) != (first.action_mask is None):
-        raise ValueError(f"{where}: action_mask must be given for every trajectory or for none")
-    for f in fields:
-        if getattr(ep, f).shape[1:] != getattr(first, f).shape[1:]:
-            raise ValueError(f"{where}: {f} has feature shape {getattr(ep, f).shape[1:]}, "
-                             f"trajectory 0 has {getattr(first, f).shape[1:]}")
-    if ep.final_observation is not None and np.shape(ep.final_observation) != ep.observation.shape[1:]:
-        raise ValueError(f"{where}: final_observation has shape {np.shape(ep.final_observation)}, "
-                         f"expected the observation's {ep.observation.shape[1:]}")
 
 
 def pad_episodes(episodes: Sequence[Episode], horizon: int | None = None) -> TensorDict:

@@ -42,6 +42,7 @@ from ..envs.connect_four.solver import (
     ConnectFourSolver,
 )
 from ..data import minari_io
+from ..data.readers import load_minari_dataset
 
 __all__ = ["DEFAULT_STEPS", "BEHAVIOURS", "dataset_id", "generate", "rollout", "outcome_stats", "behaviour_labels"]
 
@@ -187,7 +188,7 @@ def outcome_stats(episodes: list[dict]) -> dict:
 
 def behaviour_labels(dataset_id_: str = "torchrl_lpt/connect-four-v0", root=None) -> np.ndarray:
     """int64 [n_episodes]: the behaviour label of every stored episode (index into :data:`BEHAVIOURS`)."""
-    dataset = minari_io.load_minari_dataset(dataset_id_, root)
+    dataset = load_minari_dataset(dataset_id_, root)
     return np.array([int(ep.infos["behaviour"][0]) for ep in dataset.iterate_episodes()], dtype=np.int64)
 
 
