@@ -186,11 +186,13 @@ def make_env(env_id: str, seed: int | None = None):
     With ``seed``, resets go through :class:`SeededResets` (the training env); without, it is
     an ordinary env (``set_seed`` seeds it, as :func:`~torchrl_lpt.eval.evaluate` does).
     """
+    env = gym.make(env_id)
+    return _torchrl_env(env if seed is None else SeededResets(env, seed))
+
+
+def _torchrl_env(env: gym.Env):
     from torchrl.envs import DoubleToFloat, GymWrapper, TransformedEnv
 
-    env = gym.make(env_id)
-    if seed is not None:
-        env = SeededResets(env, seed)
     return TransformedEnv(GymWrapper(env), DoubleToFloat())
 
 
@@ -421,8 +423,8 @@ def train(cfg: SACConfig, out, *, resume: bool = False, progress: bool = True, l
 
     with keep_num_threads():
         torch.manual_seed(cfg.seed)
-        env = make_env(cfg.env_id, seed=cfg.seed)
-        seeded = env.base_env._env  # the SeededResets wrapper
+        seeded = SeededResets(gym.make(cfg.env_id), cfg.seed)  # make_env(cfg.env_id, seed=cfg.seed), its wrapper kept
+        env = _torchrl_env(seeded)
         obs_dim = env.observation_spec["observation"].shape[-1]
         action_spec = env.action_spec
         if not hasattr(action_spec, "space") or not hasattr(action_spec.space, "low"):
