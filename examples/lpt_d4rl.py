@@ -53,7 +53,7 @@ from torchrl_lpt.data import CropToLongest, TrajectoryDataset, minari_io
 from torchrl_lpt.diagnostics import diagnose_dataset
 from torchrl_lpt.distributed import launched_by_torchrun, setup as setup_distributed
 from torchrl_lpt.eval import aggregate_seeds, evaluate
-from torchrl_lpt.factory import best_chain, make_actor, resolve_target
+from torchrl_lpt.factory import best_chain, dataset_spec, make_actor, resolve_target, return_scale
 from torchrl_lpt.generators import GENERATORS, get_generator
 from torchrl_lpt.langevin import check_plan_target
 from torchrl_lpt.presets import fit_horizon, get_preset, preset_for
@@ -455,7 +455,7 @@ def main(argv=None) -> dict | None:
         dataset.delayed_rewards()  # no step rewards in the data: a clear error now, not after training LPT
     target = resolve_target(args.target_return, cfg, {"return_max": float(dataset.returns.max())},
                             dataset.ref_scores)
-    check_plan_target(target, dataset.return_loc, cfg.return_scale or dataset.return_scale)
+    check_plan_target(target, dataset.return_loc, return_scale(dataset_spec(dataset), cfg))
     make_env, maze_name = env_factory(dataset, dataset_id, args.root)
     if main_rank:
         print(f"{dataset!r}\npreset {cfg.name} ({args.profile}): K={cfg.context_length} layers={cfg.n_layers} "

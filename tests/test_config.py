@@ -66,3 +66,42 @@ def test_own_data_picks_the_preset_from_the_env_family_or_is_told_about_generic(
         preset_for("me/robot-v0", env_spec={"id": "MyRobot-v0", "max_episode_steps": 400})
     generic = fit_horizon(get_preset("generic"), {"id": "MyRobot-v0", "max_episode_steps": 400})
     assert (generic.env_target, generic.return_scale, generic.max_episode_steps) == (None, None, 400)
+
+
+def test_return_scale_std_puts_sigma_in_units_of_the_training_returns_spread():
+    import numpy as np
+    import torch
+
+    from torchrl_lpt.data import Episode, TrajectoryDataset
+    from torchrl_lpt.factory import build_loss, dataset_spec, return_scale
+
+    rng = np.random.default_rng(0)
+    returns = [0.0, 10.0, 20.0, 50.0, 170.0]
+    episodes = []
+    for y in returns:
+        reward = np.zeros(4)
+        reward[-1] = y
+        episodes.append(Episode(rng.normal(size=(4, 3)).astype(np.float32),
+                                rng.uniform(-1, 1, (4, 2)).astype(np.float32), reward))
+    data = TrajectoryDataset.from_episodes(episodes, source="toy", return_scale=1000.0)
+    spec = dataset_spec(data)
+    base = get_preset("maze2d-umaze", hidden=16, n_heads=2, latent_dim=8, prior="mlp")
+
+    cfg = apply_overrides(base, ["return_scale=std"])
+    assert cfg.return_scale == "std"
+    assert return_scale(spec, cfg) == pytest.approx(float(np.std(returns)))
+    head = build_loss(spec, cfg).return_head
+    scales = [m.return_scale for m in head.modules() if hasattr(m, "return_scale")
+              and isinstance(getattr(m, "return_scale"), torch.Tensor)]
+    assert scales and float(scales[0]) == pytest.approx(float(np.std(returns)))
+    # a number is taken as given (the preset's official 100 too), None takes the dataset's (1000 above)
+    assert return_scale(spec, apply_overrides(base, ["return_scale=250"])) == 250.0
+    assert return_scale(spec, base) == 100.0
+    assert return_scale(spec, apply_overrides(base, ["return_scale=none"])) == 1000.0
+    with pytest.raises(ValueError, match="return_scale='spread' is invalid: expected > 0, 'std' or None"):
+        apply_overrides(base, ["return_scale=spread"])
+    with pytest.raises(ValueError, match="return_scale=-1.0 is invalid"):
+        apply_overrides(base, ["return_scale=-1"])
+    old = {k: v for k, v in spec.items() if k != "return_std"}  # a checkpoint written before the option
+    with pytest.raises(ValueError, match="lacks; pass a number as return_scale"):
+        return_scale(old, cfg)

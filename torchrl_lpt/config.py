@@ -69,7 +69,12 @@ class LPTConfig:
         env_target: the official ``env_targets`` (data units), used with ``--target-return env_target``;
             the default planning target is the dataset's best return (targets far above the data
             throw the plan off the posteriors' manifold, docs/example.md).
-        return_scale: the return head models ``y / return_scale``; None: the dataset's.
+        return_scale: the return head models ``(y - return_loc) / return_scale``; None: the dataset's
+            (the official LPT scale of its env family, 1000 for Gym-MuJoCo); ``"std"``: the standard
+            deviation of the training returns, so that ``return_sigma`` is in units of the data's own
+            spread. The official scales were chosen for D4RL's returns; on data whose returns spread
+            much less (our generated hopper medium-replay: std 169) ``return_sigma=1`` at scale 1000 is
+            6 standard deviations and the return head ignores ``z`` (docs/example.md).
         plan_langevin_steps, plan_step_size: the planning sampler (official: 20 steps).
         plan_init: ``"chain"`` (start from the best training trajectory's chain, as the
             official code) or ``"noise"`` (as the paper's text).
@@ -114,7 +119,7 @@ class LPTConfig:
     langevin_grad_clip: float | None = None
     # planning
     env_target: float | None = None
-    return_scale: float | None = None
+    return_scale: float | str | None = None
     plan_langevin_steps: int = PLAN_LANGEVIN_STEPS
     plan_step_size: float = OFFICIAL_LANGEVIN_STEP
     plan_init: str = "chain"
@@ -155,7 +160,8 @@ class LPTConfig:
             ("plan_step_size", self.plan_step_size > 0, "> 0"),
             ("plan_init", self.plan_init in ("chain", "noise"), "'chain' or 'noise'"),
             ("env_target", self.env_target is None or self.env_target == self.env_target, "a finite number or None"),
-            ("return_scale", self.return_scale is None or self.return_scale > 0, "> 0 or None"),
+            ("return_scale", self.return_scale is None or self.return_scale == "std"
+             or (not isinstance(self.return_scale, str) and self.return_scale > 0), "> 0, 'std' or None"),
         ]
         for name, ok, expected in checks:
             if not ok:
@@ -200,7 +206,12 @@ def parse_value(text: str, hint):
     if base is int:
         return int(float(text)) if re.fullmatch(r"[+-]?\d+(\.0*)?(e\+?\d+)?", text.lower()) else int(text)
     if base is float:
-        return float(text)
+        try:
+            return float(text)
+        except ValueError:
+            if str in args:  # e.g. ``float | str | None``: a number, else the word itself
+                return text
+            raise
     return text
 
 

@@ -26,6 +26,7 @@ __all__ = [
     "MODEL_FIELDS",
     "dataset_spec",
     "make_lpt_modules",
+    "return_scale",
     "build_loss",
     "make_optimizer",
     "make_scheduler",
@@ -51,6 +52,7 @@ def dataset_spec(dataset) -> dict:
         "return_loc": float(dataset.return_loc),
         "return_scale": float(dataset.return_scale),
         "return_max": float(dataset.returns.max()),
+        "return_std": float(dataset.returns.float().std(unbiased=False)),
         "obs_loc": dataset.obs_loc.clone(),
         "obs_scale": dataset.obs_scale.clone(),
     }
@@ -84,10 +86,22 @@ def make_lpt_modules(spec: dict, cfg: LPTConfig, **generator_kwargs):
         latent_init=cfg.latent_init, action_token_dropout=cfg.action_token_dropout, attention=cfg.attention,
         **generator_kwargs,
     )
-    scale = cfg.return_scale if cfg.return_scale is not None else spec["return_scale"]
     head = make_return_head(latent, hidden=cfg.return_hidden, sigma=cfg.return_sigma,
-                            return_loc=spec["return_loc"], return_scale=scale)
+                            return_loc=spec["return_loc"], return_scale=return_scale(spec, cfg))
     return prior, gen, head
+
+
+def return_scale(spec: dict, cfg: LPTConfig) -> float:
+    """The return head's ``return_scale`` for ``cfg.return_scale``: a number as given, None the dataset's,
+    ``"std"`` the training returns' standard deviation (``spec["return_std"]``)."""
+    if cfg.return_scale is None:
+        return float(spec["return_scale"])
+    if cfg.return_scale == "std":
+        if "return_std" not in spec:
+            raise ValueError("return_scale='std' needs the training returns' std, which this spec (an older "
+                             "checkpoint's?) lacks; pass a number as return_scale")
+        return float(spec["return_std"])
+    return float(cfg.return_scale)
 
 
 def build_loss(spec: dict, cfg: LPTConfig) -> LPTLoss:
