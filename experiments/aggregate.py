@@ -1,6 +1,11 @@
 """Merge the ``results.json`` of several ``examples/lpt_d4rl.py`` runs (e.g. seeds run side by side) into one table.
 
     python experiments/aggregate.py runs/a runs/b --out docs/results_umaze.md [--plot docs/figures/x.png]
+    python experiments/aggregate.py runs/lpt_new:LPT,LPT-EI runs/baselines:DT-final,BC   # methods from each run
+
+``RUN:M1,M2`` takes only those methods of a run (with ``LPT`` come its diagnostics and training
+time), so that one seed's methods can come from several runs on the same data (e.g. a new LPT
+setting next to baselines trained before); a method of one seed in two runs is an error.
 
 Per method: mean and population std over seeds of each seed's mean score, the 95 %
 bootstrap interval of the mean over seeds, the success rate, and the plan diagnostics
@@ -17,21 +22,47 @@ import numpy as np
 from torchrl_lpt.eval import bootstrap_ci
 
 
-def load(paths):
-    per_seed, meta = {}, None
-    for p in paths:
-        payload = json.loads((Path(p) / "results.json").read_text())
+LPT_EXTRAS = ("diagnostics", "train_time_s")  # per-seed entries that belong to LPT's run
+
+
+def parse_run(spec) -> tuple[Path, list[str] | None]:
+    """``"DIR"`` -> ``(DIR, None)`` (every method); ``"DIR:M1,M2"`` -> ``(DIR, ["M1", "M2"])``."""
+    spec = str(spec)
+    if not (Path(spec) / "results.json").exists() and ":" in spec:
+        path, methods = spec.rsplit(":", 1)
+        return Path(path), [m.strip() for m in methods.split(",") if m.strip()]
+    return Path(spec), None
+
+
+def load(specs):
+    """Merge the runs' per-seed results: ``(per_seed, meta)``; ``meta`` is the first run's payload."""
+    per_seed, meta, datasets = {}, None, set()
+    for spec in specs:
+        path, wanted = parse_run(spec)
+        payload = json.loads((path / "results.json").read_text())
         meta = meta or payload
+        datasets.add(payload["dataset"])
         for seed, v in payload["per_seed"].items():
-            if seed in per_seed:
-                raise ValueError(f"seed {seed} appears in two runs ({p})")
-            per_seed[seed] = v
+            have = [m for m in v if isinstance(v[m], dict) and "score" in v[m]]
+            missing = sorted(set(wanted or []) - set(have))
+            if missing:
+                raise ValueError(f"{path}: seed {seed} has no method {missing}; it has {have}")
+            take = have if wanted is None else wanted
+            merged = per_seed.setdefault(seed, {})
+            for m in take + ([k for k in LPT_EXTRAS if k in v] if "LPT" in take else []):
+                if m in merged:
+                    raise ValueError(f"seed {seed} of {m} appears in two runs ({path}); take methods with RUN:M1,M2")
+                merged[m] = v[m]
+    if len(datasets) > 1:
+        raise ValueError(f"the runs are on different datasets: {sorted(datasets)}")
     return per_seed, meta
 
 
 def methods_of(per_seed: dict) -> list[str]:
+    """The methods every seed has, in the first seed's order."""
     first = per_seed[min(per_seed, key=int)]
-    return [m for m in first if isinstance(first[m], dict) and "score" in first[m]]
+    return [m for m in first if isinstance(first[m], dict) and "score" in first[m]
+            and all(m in v for v in per_seed.values())]
 
 
 def plot(per_seed: dict, meta: dict, path) -> None:
@@ -69,8 +100,9 @@ def table(per_seed: dict, meta: dict) -> str:
             vals = np.array([d.get(k, float("nan")) for d in diags], dtype=float)
             mean = np.nanmean(vals) if np.isfinite(vals).any() else float("nan")
             lines.append(f"| `{k}` | {mean:+.4g} | " + ", ".join(f"{x:.3g}" for x in vals) + " |")
-    times = [per_seed[s].get("train_time_s") for s in seeds]
-    lines += ["", f"LPT training wall time per seed: {min(times):.0f}-{max(times):.0f} s"]
+    times = [t for t in (per_seed[s].get("train_time_s") for s in seeds) if t is not None]
+    if times:
+        lines += ["", f"LPT training wall time per seed: {min(times):.0f}-{max(times):.0f} s"]
     return "\n".join(lines)
 
 

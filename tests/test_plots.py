@@ -55,5 +55,12 @@ def test_aggregate_merges_runs_by_seed(tmp_path):
     assert "wall time per seed: 10-14 s" in text
     aggregate.plot(per_seed, meta, tmp_path / "p.png")
     assert (tmp_path / "p.png").stat().st_size > 1000
-    with pytest.raises(ValueError, match="seed 2 appears in two runs"):
+    with pytest.raises(ValueError, match="seed 2 of LPT appears in two runs"):
         aggregate.load([a, b, run("c", [2])])
+    # one seed's methods from two runs: a new LPT next to the baselines of an earlier run
+    new = run("new", [0, 1, 2, 3, 4])
+    per_seed, _ = aggregate.load([f"{new}:LPT", f"{a}:BC", f"{b}:BC"])
+    assert [per_seed[str(s)]["LPT"]["score"] for s in range(5)] == [0, 1, 2, 3, 4]
+    assert aggregate.methods_of(per_seed) == ["LPT", "BC"] and per_seed["3"]["train_time_s"] == 13.0
+    with pytest.raises(ValueError, match="has no method \\['DT'\\]"):
+        aggregate.load([f"{a}:DT"])
