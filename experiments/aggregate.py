@@ -93,7 +93,7 @@ def table(per_seed: dict, meta: dict) -> str:
     diags = [per_seed[s]["diagnostics"]["LPT"] for s in seeds if "diagnostics" in per_seed[s]]
     if diags:
         keys = ["info_gain", "info_gain_sq_error", "info_gain_future", "info_gain_other", "chain_distance_ratio", "energy_start",
-                "energy_end", "plan_gain_top", "posterior_gain_top", "plan_return_pred", "top_posterior_return_pred",
+                "energy_end", "plan_gain_top", "plan_gain_top_matched", "posterior_gain_top", "plan_return_pred", "top_posterior_return_pred",
                 "plan_z0_norm", "posterior_z0_norm"]
         lines += ["", "| LPT diagnostic (held-out trajectories) | mean over seeds | per seed |", "| --- | --- | --- |"]
         for k in keys:

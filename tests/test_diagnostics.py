@@ -30,7 +30,7 @@ def test_a_generator_blind_to_z_has_exactly_zero_information_gain():
         torch.nn.init.zeros_(block.cross.proj.bias)
     d = plan_diagnostics(loss.eval(), two_mode_dataset(16), target_return=1.0, posterior_steps=5, plan_steps=5)
     assert d.info_gain == 0.0 and d.info_gain_other == 0.0 and d.info_gain_future == 0.0
-    assert d.plan_gain_top == 0.0 and d.posterior_gain_top == 0.0
+    assert d.plan_gain_top == 0.0 and d.posterior_gain_top == 0.0 and d.plan_gain_top_matched == 0.0
 
 
 def test_information_gain_is_the_per_step_log_likelihood_difference():
@@ -62,6 +62,12 @@ def test_when_only_the_plan_tells_the_mode_the_diagnostics_see_it():
     # planning for y = 1 gives the high-return trajectories (mode A) their own posterior's likelihood
     assert d.plan_gain_top > 0.5 * d.posterior_gain_top > 0, d
     assert abs(d.plan_return_pred - 1.0) < 0.3, d
+    # planned for their own returns (about 1) the same holds
+    assert d.plan_gain_top_matched > 0.5 * d.posterior_gain_top, d
+    # a target that is not the top trajectories' return (y = 0, the other mode) plans the other
+    # behaviour: the top trajectories get less likely than under a prior plan; the matched plan does not care
+    low = plan_diagnostics(loss, held, target_return=0.0, posterior_steps=30, plan_steps=50)
+    assert low.plan_gain_top < 0 < 0.5 * low.posterior_gain_top < low.plan_gain_top_matched, low
 
 
 def test_bad_input_is_named():
@@ -95,7 +101,7 @@ def test_several_guidance_weights_share_the_posterior_and_plan_each():
         if not f.startswith("plan_"):
             assert a == b, f
         # the prior plan of the top trajectories is drawn after every plan: the gains against it differ
-        if f not in ("plan_gain_top", "posterior_gain_top"):
+        if f not in ("plan_gain_top", "posterior_gain_top", "plan_gain_top_matched"):
             assert a == c, f
     assert both[1].plan_return_pred > both[0].plan_return_pred
     with pytest.raises(ValueError, match="non-empty sequence"):

@@ -25,6 +25,9 @@ a set of trajectories (held-out ones, when you have them) and on the top-return 
   manifold the generator was trained on), and ``plan_gain_top``: the top trajectories'
   action log-likelihood under planned ``z`` minus that under prior ``z`` (nats/step).
   Positive means planning for ``y`` moves the policy towards the high-return behaviour.
+  ``plan_gain_top_matched`` is the same with each top trajectory's plan inferred for *its own*
+  return instead of ``y``: it separates "planning does not reach the behaviour of a return" from
+  "the target ``y`` is not the top trajectories' return" (``y`` is often the data's single best).
 
 Run it from Python (``plan_diagnostics(loss, trajectories, target_return=y)``) or on a
 finished run: ``python -m torchrl_lpt.diagnostics RUN_DIR/seed0/checkpoint.pt [--heldout ID]``.
@@ -69,6 +72,7 @@ class PlanDiagnostics:
     posterior_gain_top: float  # top trajectories: own posterior vs prior z, nats/step
     info_gain_sq_error: float  # info_gain as the drop in squared action error per step (continuous; NaN if discrete)
     info_gain_future: float  # z inferred from the first half of each trajectory, scored on its second half, nats/step
+    plan_gain_top_matched: float = float("nan")  # top trajectories: z planned for their own returns vs prior z
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -84,7 +88,8 @@ class PlanDiagnostics:
                 f"r(U(z))={d.plan_return_pred:.3g} (top trajectories: return {d.top_return_mean:.3g}, their "
                 f"posteriors predict {d.top_posterior_return_pred:.3g}), ||z0|| plan {d.plan_z0_norm:.2f} vs "
                 f"posterior {d.posterior_z0_norm:.2f}; top trajectories' gain: planned z {d.plan_gain_top:+.4f}, "
-                f"own posterior {d.posterior_gain_top:+.4f} nats/step")
+                f"planned for their own returns {d.plan_gain_top_matched:+.4f}, own posterior {d.posterior_gain_top:+.4f} "
+                f"nats/step")
 
 
 def crop_batch(batch: TensorDictBase, mask_key="mask", step_keys=None) -> TensorDictBase:
@@ -215,15 +220,17 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     # planning for each weight (the posterior figures are shared), then what the plans do to the top
     # trajectories' likelihood against a prior plan
     init = None if plan_init is None else plan_init.expand(n_top, *loss.latent_shape).clone()
-    plans = []
-    for w in weights:
+    y_top = top.get(k.return_).float().reshape(n_top)
+
+    def plan(targets, w):
         with torch.enable_grad():
-            z0_plan = infer_plan(loss.prior, loss.return_head, torch.full((n_top,), float(target_return)),
-                                 loss.latent_shape, return_pred_key=k.return_pred, guidance_weight=w,
-                                 n_steps=plan_steps, step_size=plan_step_size or loss.langevin_step_size,
-                                 z0_init=None if init is None else init.clone(), generator=g)
-        plans.append(z0_plan)
+            return infer_plan(loss.prior, loss.return_head, targets, loss.latent_shape, return_pred_key=k.return_pred,
+                              guidance_weight=w, n_steps=plan_steps, step_size=plan_step_size or loss.langevin_step_size,
+                              z0_init=None if init is None else init.clone(), generator=g)
+
+    plans = [plan(torch.full((n_top,), float(target_return)), w) for w in weights]
     z_prior_top = _z(loss, torch.randn((n_top, *loss.latent_shape), generator=g))
+    matched = [plan(y_top, w) for w in weights]  # drawn after the rest: the other figures stay as before
     lp_top_prior = action_log_prob_per_step(loss, top, z_prior_top)
     with torch.no_grad():
         top_pred = loss.predict_return(z_top).mean()
@@ -244,7 +251,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         info_gain_sq_error=float("nan") if gen.discrete else float((lp_own - lp_prior).mean()) * 2 * gen.action_std**2,
     )
     out = []
-    for z0_plan in plans:
+    for z0_plan, z0_matched in zip(plans, matched):
         z_plan = _z(loss, z0_plan)
         with torch.no_grad():
             plan_pred = loss.predict_return(z_plan).mean()
@@ -253,6 +260,8 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
             plan_return_pred=float(plan_pred),
             plan_z0_norm=float(z0_plan.flatten(1).norm(dim=-1).mean()),
             plan_gain_top=float((action_log_prob_per_step(loss, top, z_plan) - lp_top_prior).mean()),
+            plan_gain_top_matched=float((action_log_prob_per_step(loss, top, _z(loss, z0_matched))
+                                         - lp_top_prior).mean()),
         ))
     return out if several else out[0]
 
