@@ -79,8 +79,11 @@ def plot(per_seed: dict, meta: dict, path) -> None:
 def table(per_seed: dict, meta: dict) -> str:
     seeds = sorted(per_seed, key=int)
     methods = methods_of(per_seed)
+    partial = sorted({m for v in per_seed.values() for m in v if isinstance(v[m], dict) and "score" in v[m]}
+                     - set(methods))
     lines = [f"{meta['dataset']}: {meta['score_label']}; seeds {seeds}; target y={meta['target_return']:g}; "
-             f"{meta['episodes']} episodes per seed; {meta['train_steps']} LPT gradient steps", "",
+             f"{meta['episodes']} episodes per seed; {meta['train_steps']} LPT gradient steps"
+             + (f"; left out, not in every seed: {', '.join(partial)}" if partial else ""), "",
              "| method | score mean ± std | 95 % CI (bootstrap over seeds) | success | per seed |",
              "| --- | --- | --- | --- | --- |"]
     for m in methods:

@@ -62,5 +62,8 @@ def test_aggregate_merges_runs_by_seed(tmp_path):
     per_seed, _ = aggregate.load([f"{new}:LPT", f"{a}:BC", f"{b}:BC"])
     assert [per_seed[str(s)]["LPT"]["score"] for s in range(5)] == [0, 1, 2, 3, 4]
     assert aggregate.methods_of(per_seed) == ["LPT", "BC"] and per_seed["3"]["train_time_s"] == 13.0
+    per_seed, meta = aggregate.load([f"{new}:LPT", f"{a}:BC"])  # BC has seeds 0, 1 only
+    assert aggregate.methods_of(per_seed) == ["LPT"]
+    assert "left out, not in every seed: BC" in aggregate.table(per_seed, meta)
     with pytest.raises(ValueError, match="has no method \\['DT'\\]"):
         aggregate.load([f"{a}:DT"])
