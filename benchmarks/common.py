@@ -57,6 +57,9 @@ class ModelConfig:
 
 HOPPER = ModelConfig()
 HOPPER_SPLIT = dataclasses.replace(HOPPER, attention_window=None)
+# examples/lpt_d4rl.py's CPU profile (--profile small) of the hopper preset: 64 wide, 4 heads, 16-d latent
+# tokens, 4 Langevin steps, K = 64 split over the 3 layers (windows 22, 21, 21)
+HOPPER_SMALL = ModelConfig(hidden=64, n_heads=4, latent_shape=(4, 16), attention_window=None, langevin_steps=4)
 TINY = ModelConfig(obs_dim=3, action_dim=2, latent_shape=(2, 8), context_length=6, hidden=16, n_layers=2,
                    attention_window=None, max_timestep=64, langevin_steps=2, plan_steps=3, unet_dim=4,
                    unet_mults=(1, 2))
@@ -224,11 +227,17 @@ TASKS: dict[str, str] = {
 
 
 def run_task(task: str, spec: dict) -> dict:
-    """Run worker task ``task`` (a key of :data:`TASKS`) in this process; returns its result dict."""
+    """Run worker task ``task`` (a key of :data:`TASKS`) in this process; returns its result dict.
+
+    ``spec["kernels"]``, if given, swaps kernels of the model for the task (:func:`reference.swapped_kernels`).
+    """
     if task not in TASKS:
         raise SystemExit(f"unknown task {task!r}; expected one of {sorted(TASKS)}")
     module, function = TASKS[task].split(":")
-    return getattr(importlib.import_module(module), function)(spec)
+    from .reference import swapped_kernels
+
+    with swapped_kernels(**spec.get("kernels", {})):  # e.g. {"attention": "autograd"} (bench_kernels)
+        return getattr(importlib.import_module(module), function)(spec)
 
 
 def runner(isolated: bool):

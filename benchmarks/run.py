@@ -1,8 +1,8 @@
 """All LPT speed/memory benchmarks: ``python benchmarks/run.py [--quick] [--threads N]``.
 
 Prints the tables, checks the targets of issue #6 (as ratios measured in this run) and writes
-``benchmarks/results/latest.json`` and ``latest.md``. About 10 minutes on 2 quiet CPU cores
-with one thread (``--quick``: about 4). Each measurement runs in a fresh process.
+``benchmarks/results/latest.json`` and ``latest.md``. About 14 minutes on 2 quiet CPU cores
+with one thread (``--quick``: about 6). Each measurement runs in a fresh process.
 """
 from __future__ import annotations
 
@@ -17,10 +17,10 @@ if __package__ in (None, ""):  # `python benchmarks/run.py`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     __package__ = "benchmarks"
 
-from benchmarks import bench_act, bench_profile, bench_train  # noqa: E402
+from benchmarks import bench_act, bench_kernels, bench_profile, bench_train  # noqa: E402
 from benchmarks.common import HOPPER, HOPPER_SPLIT, TINY, Table, machine_info  # noqa: E402
 
-SECTIONS = ("train", "scaling", "plan_act", "profile")
+SECTIONS = ("train", "scaling", "plan_act", "profile", "kernels")
 
 
 def main(argv=None) -> dict:
@@ -67,6 +67,12 @@ def main(argv=None) -> dict:
             print(t.text(), flush=True)
     if "profile" in only:
         ts, raw["profile"] = bench_profile.tables(cfg=configs[0], batch=batches[0], T=T, n_envs=n_envs, **kw)
+        tables += ts
+        for t in ts:
+            print(t.text(), flush=True)
+    if "kernels" in only:
+        cases = dict(train_cases=((TINY, T),), batch=batches[0], plan_configs=(TINY,), n_envs=n_envs) if a.smoke else {}
+        ts, raw["kernels"] = bench_kernels.tables(**cases, **kw)
         tables += ts
         for t in ts:
             print(t.text(), flush=True)

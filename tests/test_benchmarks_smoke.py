@@ -13,7 +13,7 @@ def test_benchmark_suite_smoke(tmp_path):
     result = main(["--smoke", "--out", str(tmp_path)])
     assert (tmp_path / "smoke.md").read_text().startswith("# LPT benchmarks")
     data = json.loads((tmp_path / "smoke.json").read_text())
-    assert set(data["raw"]) == {"train", "scaling", "plan_act", "profile"}
+    assert set(data["raw"]) == {"train", "scaling", "plan_act", "profile", "kernels"}
     train = {r["generator"] for r in result["raw"]["train"]}
     assert {"ours", "dense-sdpa"} <= train
     assert all(r["wall_s"] > 0 and r["peak_rss_mb"] > 0 for r in result["raw"]["train"])

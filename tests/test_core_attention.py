@@ -32,6 +32,31 @@ def test_sliding_window_gradients_equal_dense():
         torch.testing.assert_close(a, b)
 
 
+# The blocked kernel's backward is hand-written (modules/attention.py): its values and gradients
+# against the dense definition, on the strided q, k, v views of a fused projection as the generator
+# passes them, and against finite differences.
+@pytest.mark.parametrize("L,window,n_heads", [(9, 1, 1), (40, 4, 2), (41, 5, 1), (64, 8, 4), (200, 3, 2)])
+@pytest.mark.parametrize("state_queries", [False, True])
+def test_blocked_kernel_equals_dense_values_and_gradients(L, window, n_heads, state_queries):
+    B, hd = 2, 4
+    x = torch.randn(B, L, 3 * n_heads * hd, dtype=torch.float64, requires_grad=True)
+    q, k, v = (t.view(B, L, n_heads, hd).transpose(1, 2) for t in x.chunk(3, -1))  # (B, nh, L, hd) views
+    out = sliding_window_attention(q, k, v, window, state_queries=state_queries)
+    ref = dense_reference(q, k, v, window)
+    ref = ref[:, :, 0::2] if state_queries else ref
+    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
+    w = torch.randn_like(ref)
+    g1, = torch.autograd.grad((out * w).sum(), x)
+    g2, = torch.autograd.grad((ref * w).sum(), x)
+    torch.testing.assert_close(g1, g2, rtol=1e-9, atol=1e-10)
+
+
+@pytest.mark.parametrize("state_queries", [False, True])
+def test_blocked_kernel_gradcheck(state_queries):
+    q, k, v = (torch.randn(2, 2, 13, 3, dtype=torch.float64, requires_grad=True) for _ in range(3))
+    assert torch.autograd.gradcheck(lambda *t: sliding_window_attention(*t, 2, state_queries=state_queries), (q, k, v))
+
+
 def test_window_below_one_is_an_error():
     q = torch.randn(1, 1, 4, 2)
     with pytest.raises(ValueError, match="window"):

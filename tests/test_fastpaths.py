@@ -1,4 +1,6 @@
-"""Every fast path equals its reference: blocked kernel, generator, prefix reuse, Langevin, KV-cache acting, Mish."""
+"""Every fast path equals its reference: generator, prefix reuse, Langevin, KV-cache acting, Mish.
+
+The blocked attention kernel's own equality tests (values, gradients, gradcheck) are in test_core_attention.py."""
 import sys
 from pathlib import Path
 
@@ -11,41 +13,38 @@ from tensordict.nn import TensorDictModule
 from torchrl_lpt import LPTLoss
 from torchrl_lpt.actor import LPTActor
 from torchrl_lpt.modules import TrajectoryGenerator, make_prior, make_return_head, make_trajectory_generator
-from torchrl_lpt.modules.attention import pad_to_blocks, window_attention_padded
 from torchrl_lpt.modules.cache import TrajectoryKVCache
 from torchrl_lpt.modules.prior import mish as lean_mish
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/ lives at the repo root
-from benchmarks.reference import DenseReferenceGenerator  # noqa: E402
+from benchmarks.reference import (DenseReferenceGenerator, blocked_attention_autograd,  # noqa: E402
+                                  blocked_attention_sdpa, swapped_kernels)
 
 
-def dense_attention(q, k, v, window):
-    """Softmax attention with the mask written out from its definition. q, k, v: [B, nh, L, hd]."""
-    L = q.shape[-2]
-    i, j = torch.arange(L)[:, None], torch.arange(L)[None, :]
-    allowed = (j <= i) & (j // 2 > i // 2 - window)
-    scores = (q @ k.transpose(-1, -2) / q.shape[-1] ** 0.5).masked_fill(~allowed, float("-inf"))
-    return torch.softmax(scores, -1) @ v
+@pytest.mark.parametrize("kernel", [blocked_attention_autograd, blocked_attention_sdpa])
+@pytest.mark.parametrize("L,window,n_heads,state_queries", [(7, 4, 1, False), (41, 5, 2, True), (200, 3, 4, False)])
+def test_benchmark_alternatives_to_the_blocked_kernel_equal_it(kernel, L, window, n_heads, state_queries):
+    """benchmarks/bench_kernels.py times these against the hand-written backward: the same values and gradients."""
+    from torchrl_lpt.modules import sliding_window_attention
 
-
-@pytest.mark.parametrize("L,window,n_heads", [(9, 1, 1), (40, 4, 2), (41, 5, 1), (64, 8, 4), (200, 3, 2)])
-@pytest.mark.parametrize("state_queries", [False, True])
-def test_blocked_kernel_equals_dense_values_and_gradients(L, window, n_heads, state_queries):
-    B, hd = 2, 4
-    x = torch.randn(B, L, 3 * n_heads * hd, dtype=torch.float64, requires_grad=True)
-    padded = pad_to_blocks(x, window)
-    out = window_attention_padded(padded, n_heads, window, state_queries)
-    start = window if state_queries else 2 * window
-    n = -(-L // 2) if state_queries else L
-    out = out[:, start:start + n]
-    q, k, v = (t.view(B, L, n_heads, hd).transpose(1, 2) for t in x.chunk(3, -1))
-    ref = dense_attention(q, k, v, window).transpose(1, 2).reshape(B, L, n_heads * hd)
-    ref = ref[:, 0::2] if state_queries else ref
-    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-10)
+    q, k, v = (torch.randn(2, n_heads, L, 4, dtype=torch.float64, requires_grad=True) for _ in range(3))
+    ref = sliding_window_attention(q, k, v, window, state_queries=state_queries)
+    out = kernel(q, k, v, window, state_queries=state_queries)
+    torch.testing.assert_close(out, ref, rtol=1e-10, atol=1e-12)
     w = torch.randn_like(ref)
-    g1, = torch.autograd.grad((out * w).sum(), x)
-    g2, = torch.autograd.grad((ref * w).sum(), x)
-    torch.testing.assert_close(g1, g2, rtol=1e-9, atol=1e-10)
+    for a, b in zip(torch.autograd.grad((out * w).sum(), (q, k, v)), torch.autograd.grad((ref * w).sum(), (q, k, v))):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_swapped_kernels_reach_the_model_and_are_restored():
+    import torchrl_lpt.modules.generator as generator_module
+    import torchrl_lpt.modules.prior as prior_module
+
+    before = (generator_module.sliding_window_attention, prior_module.mish)
+    with swapped_kernels(attention="autograd", mish="aten"):
+        assert generator_module.sliding_window_attention is blocked_attention_autograd
+        assert prior_module.mish is F.mish
+    assert (generator_module.sliding_window_attention, prior_module.mish) == before
 
 
 def _gen(aw=None, K=8, n_layers=3, n_heads=2, **kw):
@@ -69,6 +68,30 @@ def test_generator_equals_dense_reference(aw, K, n_layers, n_heads, T):
         assert (x is None) == (y is None)
         if x is not None:
             torch.testing.assert_close(x, y, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("window,n", [(3, 2), (8, 2), (4, 5)])
+def test_block_step_equals_the_block_on_the_whole_sequence(window, n):
+    """The KV-cache step's block API: the newest n tokens against the keys/values of the ones before
+    give the block's full-sequence output at those tokens (and leave their own keys/values in kv)."""
+    from torchrl_lpt.modules import sliding_window_mask
+
+    block = _gen(aw=window, n_layers=1).blocks[0]
+    B, L, h = 2, 13, 16
+    x, zt = torch.randn(B, L, h, dtype=torch.float64), torch.randn(B, 2, h, dtype=torch.float64)
+    full = block(x, zt)  # (B, L, h)
+    _, k, v = block.attn.project(block.ln1(x))  # (B, nh, L, hd)
+    merged = torch.stack([t.transpose(1, 2).reshape(B, L, h) for t in (k, v)], 1)  # (B, 2, L, h)
+    kv = merged.clone()
+    kv[:, :, -n:] = float("nan")  # the step writes the new tokens' keys/values itself
+    allowed = sliding_window_mask(L, window)[-n:]  # (n, L)
+    mask = torch.zeros(B, n, L, dtype=x.dtype).masked_fill_(~allowed, float("-inf"))
+    latent_kv = block.cross.latent_kv(zt)
+    out = block.step(x[:, -n:], kv, mask, latent_kv)
+    torch.testing.assert_close(out, full[:, -n:], rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(kv, merged, rtol=1e-12, atol=1e-12)
+    last = block.step(x[:, -n:], kv, mask, latent_kv, last_only=True)
+    torch.testing.assert_close(last, full[:, -1:], rtol=1e-12, atol=1e-12)
 
 
 def test_log_prob_fn_reuses_the_prefix_only_when_exact():

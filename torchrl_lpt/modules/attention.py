@@ -7,34 +7,39 @@ window of ``w`` *steps*, token ``i`` (step ``t_i = i // 2``) may attend to token
     j <= i                      (causal: a state never sees its own action)
     t_j > t_i - w               (only the current step and the ``w - 1`` before)
 
-The blocked implementation splits the sequence into blocks of ``w`` steps
-(``2w`` tokens). Every query block needs the keys of its own block and of the
-block before, so each block does a ``[2w, 4w]`` attention: O(T * w) time and
-memory instead of the O(T^2) of a dense ``T x T`` mask; blocks further back are
-never touched.
+Every kernel here takes ``q, k, v`` ``[B, nh, L, hd]``, like
+``F.scaled_dot_product_attention``, and returns ``[B, nh, Lq, hd]``;
+``state_queries=True`` evaluates only the state tokens' queries (``Lq = ceil(L / 2)``:
+the last layer of the generator needs nothing else, actions are read at state
+tokens), halving that layer's attention, projection, cross-attention and MLP.
 
-How it avoids copies (:func:`window_attention_padded`, the kernel the generator
-uses): the layer input is padded once to ``[B, (nb + 1) * 2w, h]`` -- one block
-of padding in front of every sequence, the tail rounded up to whole blocks --
-and projected to ``qkv``. Flattened over the batch, that layout is a run of
-equal blocks, so the ``(previous, own)`` key pairs of *all* blocks are one
-strided view of ``qkv`` (stride one block, length two) and the whole layer is
-a handful of batched matmuls on views: no ``cat``, no per-block padding, no
-transposes. The first real block of each sequence sees the padding block as
-its "previous" one; those scores are set to ``-inf``. Query blocks that are
-padding produce finite garbage in padding rows, which the caller drops (and
-whose gradient is zero). The mask inside a pair of blocks is the same for
-every block, so it is one additive ``[2w, 4w]`` bias, built once.
+:func:`sliding_window_attention` (the CPU path) splits the sequence into blocks
+of ``w`` steps (``2w`` tokens). Every query block needs the keys of its own
+block and of the block before, so each block does a ``[2w, 4w]`` attention:
+O(L * w) time and memory instead of the O(L^2) of a dense ``L x L`` mask. Each
+of ``q, k, v`` is padded once, one block of zeros in front of every sequence and
+the tail rounded up to whole blocks; per head, flattened over the batch, that
+layout is a run of equal blocks, so the ``(previous, own)`` key pairs of *all*
+blocks are one strided view (stride one block, length two) and a head is a
+handful of batched matmuls on views. The first real block of each sequence
+sees the padding block as its "previous" one; those scores are set to
+``-inf``. Query blocks that are padding produce finite garbage in padding rows,
+which are dropped (and whose gradient is zero). The mask inside a pair of
+blocks is the same for every block: one additive ``[2w, 4w]`` bias, built once.
 
-``state_queries=True`` evaluates only the state tokens' queries (the last
-layer of the generator needs nothing else: actions are read at state tokens),
-halving that layer's attention, projection, cross-attention and MLP.
+Its backward is written by hand (:class:`_WindowAttention`, public ops only), one
+head at a time. A training step of the hopper small profile (batch 16, 4 heads)
+takes 1.17-1.19x the CPU time at K = 20, T = 1000 with autograd differentiating the
+same forward (1.05-1.10x at K = 64, T = 430) and 1.24-1.25x with
+``F.scaled_dot_product_attention`` on the blocks (1.09-1.15x), two runs of
+``python -m benchmarks.bench_kernels``; peak memory differs by less than those runs'
+noise (+-7%). Its equality tests are in ``tests/test_core_attention.py``.
 
 On CUDA the generator uses :func:`flex_window_attention` instead: PyTorch's
 ``flex_attention`` (compiled) with the same rule as a ``BlockMask``, which skips
 the blocks of the ``L x L`` score matrix outside the window. On the CPU its
 forward runs (eagerly, for the equality test) but torch 2.13 has no CPU backward
-for it, so the blocked kernel above stays the CPU path.
+for it, so the blocked kernel stays the CPU path.
 """
 from __future__ import annotations
 
@@ -49,21 +54,26 @@ __all__ = [
     "flex_window_attention",
     "sliding_window_attention",
     "sliding_window_mask",
-    "window_attention_padded",
-    "pad_to_blocks",
 ]
 
 
-def sliding_window_mask(num_tokens: int, window: int, device=None) -> torch.Tensor:
+def sliding_window_mask(num_tokens: int, window: int, device=None,
+                        key_valid: torch.Tensor | None = None) -> torch.Tensor:
     """Dense ``[L, L]`` boolean mask (True = may attend) of the rule above.
 
-    This is the O(L^2) reference; the blocked kernel never builds it.
+    This is the O(L^2) reference; the blocked kernel never builds it. ``key_valid`` ``[B, L]``
+    (left-padded windows, acting) also hides the padded keys: ``[B, 1, L, L]``. A padded query
+    still sees itself, so that no row is empty (an empty row gives NaN).
     """
     idx = torch.arange(num_tokens, device=device)
     steps = idx // 2
     causal = idx[None, :] <= idx[:, None]
     in_window = steps[None, :] > steps[:, None] - window
-    return causal & in_window
+    mask = causal & in_window
+    if key_valid is not None:
+        eye = torch.eye(num_tokens, dtype=torch.bool, device=device)
+        mask = mask & (key_valid[:, None, None, :] | eye)
+    return mask
 
 
 @functools.lru_cache(maxsize=64)
@@ -77,135 +87,92 @@ def _pair_bias(window: int, query_step: int, dtype: torch.dtype, device: torch.d
     return bias.masked_fill_(~allowed, float("-inf"))
 
 
-def pad_to_blocks(x: torch.Tensor, window: int) -> torch.Tensor:
-    """``[B, L, h] -> [B, (nb + 1) * 2w, h]``: one zero block in front, the tail zero-padded to whole blocks."""
-    blk = 2 * window
-    nb = -(-x.shape[1] // blk)
-    return F.pad(x, (0, 0, blk, nb * blk - x.shape[1]))
-
-
-def _views(qkv: torch.Tensor, n_heads: int, head: int, blk: int, query_step: int):
-    """Strided ``[nwin, ., hd]`` views of one head: own-block queries, (previous, own) keys and values."""
-    B, Lp, h3 = qkv.shape
-    h = h3 // 3
-    hd = h // n_heads
-    nwin = B * Lp // blk - 1
-    rows = qkv.view(B * Lp, h3)  # contiguous: every slice below is a view, no copy
-    c = head * hd
-    q = rows[blk:, c:c + hd].view(nwin, blk, hd)[:, ::query_step]  # own block's queries
+def _block_views(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, blk: int, query_step: int):
+    """Padded rows ``[R, hd]`` of one head (``R`` a multiple of the block ``blk``) -> ``[nwin, ., hd]``
+    views: every block's queries (but the first's) and its (previous, own) keys and values."""
+    nwin = q.shape[0] // blk - 1
+    qb = q[blk:].view(nwin, blk, -1)[:, ::query_step]
     # windows of 2 blocks (previous, own) every block: overlapping views, (nwin, 2 blk, hd);
     # unfold rather than as_strided, which would need the storage offset (a torch.compile graph break)
-    k = rows[:, h + c:h + c + hd].unfold(0, 2 * blk, blk).transpose(1, 2)
-    v = rows[:, 2 * h + c:2 * h + c + hd].unfold(0, 2 * blk, blk).transpose(1, 2)
-    return q, k, v
+    kb, vb = (t.unfold(0, 2 * blk, blk).transpose(1, 2) for t in (k, v))
+    return qb, kb, vb
 
 
 class _WindowAttention(torch.autograd.Function):
-    """Blocked window attention on a padded, fused ``qkv`` (see the module docstring); returns ``[B, Lp / qs, h]``."""
+    """Blocked window attention on padded rows ``q, k, v`` ``[nh, R, hd]`` (see the module docstring).
+
+    Returns ``[nh, R / 2w, 2w / query_step, hd]``: every block's outputs (the first block's are zero).
+    ``seq_blocks``: blocks per sequence, its padding block included. One head at a time, so that the
+    scores held at once are one head's.
+    """
 
     @staticmethod
-    def forward(ctx, qkv, n_heads: int, window: int, query_step: int):
-        B, Lp, h3 = qkv.shape
-        h, blk = h3 // 3, 2 * window
-        hd = h // n_heads
-        n_blocks = B * Lp // blk
-        bq = blk // query_step
-        scale = 1.0 / math.sqrt(hd)
-        bias = _pair_bias(window, query_step, qkv.dtype, qkv.device)
-        out = qkv.new_empty(n_blocks, bq, h)
-        out[0].zero_()  # the first padding block is no query block's output
+    def forward(ctx, q, k, v, window: int, query_step: int, seq_blocks: int):
+        blk = 2 * window
+        scale = 1.0 / math.sqrt(q.shape[-1])
+        bias = _pair_bias(window, query_step, q.dtype, q.device)
+        out = q.new_empty(q.shape[0], q.shape[1] // blk, blk // query_step, q.shape[-1])
+        out[:, 0].zero_()  # the first padding block is no window's query block
         probs = []
-        for head in range(n_heads):
-            q, k, v = _views(qkv, n_heads, head, blk, query_step)
-            s = torch.baddbmm(bias, q, k.transpose(1, 2), alpha=scale)  # [nwin, bq, 2blk]
-            s[:: Lp // blk, :, :blk] = float("-inf")  # first real block of each sequence: no previous block
+        for head in range(q.shape[0]):
+            qb, kb, vb = _block_views(q[head], k[head], v[head], blk, query_step)
+            s = torch.baddbmm(bias, qb, kb.transpose(1, 2), alpha=scale)  # (nwin, bq, 2 blk)
+            s[::seq_blocks, :, :blk] = float("-inf")  # first real block of each sequence: no previous block
             p = torch.softmax(s, dim=-1)
-            if n_heads == 1:
-                torch.bmm(p, v, out=out[1:])
-            else:
-                out[1:, :, head * hd:(head + 1) * hd] = torch.bmm(p, v)
+            torch.bmm(p, vb, out=out[head, 1:])
             probs.append(p)
-        ctx.save_for_backward(qkv, *probs)
-        ctx.config = (n_heads, window, query_step, scale)
-        return out.view(B, Lp // query_step, h)
+        ctx.save_for_backward(q, k, v, *probs)
+        ctx.config = (window, query_step, scale)
+        return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        qkv, *probs = ctx.saved_tensors
-        n_heads, window, query_step, scale = ctx.config
-        B, Lp, h3 = qkv.shape
-        h, blk = h3 // 3, 2 * window
-        hd = h // n_heads
-        n_blocks = B * Lp // blk
-        bq = blk // query_step
-        grad_out = grad_out.contiguous().view(n_blocks, bq, h)[1:]
-        # every row is written below except the queries of the first padding block (and the
-        # action rows with state queries): only those are zeroed
-        grad_qkv = torch.empty_like(qkv, memory_format=torch.contiguous_format)
-        rows = grad_qkv.view(n_blocks, blk, h3)
-        rows[0, :, :h].zero_()
-        if query_step > 1:
-            rows[:, 1::query_step, :h].zero_()
+        q, k, v, *probs = ctx.saved_tensors
+        window, query_step, scale = ctx.config
+        blk = 2 * window
+        dq, dk, dv = torch.zeros_like(q), torch.empty_like(k), torch.empty_like(v)
         for head, p in enumerate(probs):
-            q, k, v = _views(qkv, n_heads, head, blk, query_step)
-            dq_view, dk_view, dv_view = _views(grad_qkv, n_heads, head, blk, query_step)
-            do = grad_out[..., head * hd:(head + 1) * hd]  # [nwin, bq, hd]
-            ds = torch._softmax_backward_data(torch.bmm(do, v.transpose(1, 2)), p, -1, p.dtype)
-            ds.mul_(scale)
-            dq_view.copy_(torch.bmm(ds, k))
-            for view, win in ((dk_view, torch.bmm(ds.transpose(1, 2), q)), (dv_view, torch.bmm(p.transpose(1, 2), do))):
-                # a window's halves are the previous block and its own: block i gets the first
-                # half of window i and the second half of window i - 1
-                prev = view[:, :blk]  # blocks 0 .. nwin - 1
-                prev.copy_(win[:, :blk])
-                prev[1:].add_(win[:-1, blk:])
-                view[-1, blk:].copy_(win[-1, blk:])  # the last block: only an "own" half
-        return grad_qkv, None, None, None
+            qb, kb, vb = _block_views(q[head], k[head], v[head], blk, query_step)
+            do = grad_out[head, 1:]  # (nwin, bq, hd)
+            dp = torch.bmm(do, vb.transpose(1, 2))
+            ds = dp.sub_((dp * p).sum(-1, keepdim=True)).mul_(p).mul_(scale)  # the softmax's backward, scaled
+            dq[head, blk:].view(qb.shape[0], blk, -1)[:, ::query_step] = torch.bmm(ds, kb)
+            for grad, win in ((dk, torch.bmm(ds.transpose(1, 2), qb)), (dv, torch.bmm(p.transpose(1, 2), do))):
+                # window i holds blocks (i, i + 1): block j gets the first half of window j, the second of j - 1
+                blocks = grad[head].view(-1, blk, grad.shape[-1])
+                blocks[:-1] = win[:, :blk]
+                blocks[1:-1] += win[:-1, blk:]
+                blocks[-1] = win[-1, blk:]
+        return dq, dk, dv, None, None, None
 
 
-def window_attention_padded(qkv: torch.Tensor, n_heads: int, window: int, state_queries: bool = False) -> torch.Tensor:
-    """Sliding-window attention on a fused, padded ``qkv``.
-
-    Args:
-        qkv: ``[B, Lp, 3h]`` contiguous, the projection of :func:`pad_to_blocks` output
-            (``Lp = (nb + 1) * 2w``, first ``2w`` rows of each sequence are padding).
-        n_heads: heads ``nh`` (``h = nh * hd``). window: ``w`` in steps.
-        state_queries: only evaluate queries at state (even) tokens.
-
-    Returns:
-        ``[B, Lp, h]`` (``[B, Lp / 2, h]`` with ``state_queries``) in the same padded
-        layout; real token ``i`` is row ``2w + i`` (state ``t``: row ``w + t``).
-    """
-    if window < 1:
-        raise ValueError(f"window must be >= 1 step, got {window}")
-    B, Lp, h3 = qkv.shape
-    if Lp % (2 * window) or Lp < 4 * window or h3 % (3 * n_heads):
-        raise ValueError(f"qkv must be [B, (nb + 1) * 2w, 3h] with nb >= 1, got {tuple(qkv.shape)} for w={window}")
-    return _WindowAttention.apply(qkv.contiguous(), n_heads, window, 2 if state_queries else 1)
-
-
-def sliding_window_attention(
-    q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, window: int
-) -> torch.Tensor:
+def sliding_window_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, window: int,
+                             state_queries: bool = False) -> torch.Tensor:
     """Causal attention restricted to the last ``window`` steps, in O(L * window).
 
     Args:
         q, k, v: ``[B, nh, L, hd]`` over interleaved state/action tokens (L may be odd).
         window: window ``w`` in steps (>= 1).
+        state_queries: only evaluate the queries at state (even) tokens.
 
     Returns:
-        ``[B, nh, L, hd]``, equal to dense attention with :func:`sliding_window_mask`.
+        ``[B, nh, L, hd]`` (``[B, nh, ceil(L / 2), hd]`` with ``state_queries``), equal to dense
+        attention with :func:`sliding_window_mask` (its rows ``0::2`` with ``state_queries``).
     """
     if window < 1:
         raise ValueError(f"window must be >= 1 step, got {window}")
     B, nh, L, hd = q.shape
     if L <= 2 * window:  # a single block: plain masked attention is already O(L * w)
         mask = sliding_window_mask(L, window, q.device)
+        if state_queries:
+            q, mask = q[:, :, 0::2], mask[0::2]
         return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-    qkv = torch.cat([t.transpose(1, 2).reshape(B, L, nh * hd) for t in (q, k, v)], dim=-1)  # (B, L, 3h)
-    out = window_attention_padded(pad_to_blocks(qkv, window), nh, window)  # (B, Lp, h)
-    out = out[:, 2 * window: 2 * window + L]
-    return out.reshape(B, L, nh, hd).transpose(1, 2)
+    blk, step = 2 * window, 2 if state_queries else 1
+    nb = -(-L // blk)
+    # (nh, B, (nb + 1) 2w, hd): per head, the sequences one after another, each behind a zero block
+    rows = (F.pad(t.transpose(0, 1), (0, 0, blk, nb * blk - L)).view(nh, -1, hd) for t in (q, k, v))
+    out = _WindowAttention.apply(*rows, window, step, nb + 1).view(nh, B, -1, hd)
+    return out[:, :, blk // step: blk // step + -(-L // step)].transpose(0, 1)
 
 
 # ---------------------------------------------------------------------------- flex_attention (CUDA)

@@ -24,7 +24,6 @@ cache: tokens before step 0 are masked (their weight is exactly 0).
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 from .generator import TrajectoryGenerator
 
@@ -96,10 +95,10 @@ class TrajectoryKVCache:
         g = self.generator
         N, C = observation.shape[0], self.length
         t = step.reshape(N, 1)
-        t_emb = g.embed_timestep((t + torch.arange(-1, 1, device=t.device)).clamp(0, g.max_timestep - 1))  # (N, 2, h)
-        s = g.embed_state((observation - g.obs_loc) / g.obs_scale) + t_emb[:, 1]
-        a = g.embed_action(prev_action) + t_emb[:, 0]
-        x = g.drop(g.ln_in(torch.stack([a, s], dim=1)))  # (N, 2, h): a_{t-1}, s_t
+        # the new tokens a_{t-1}, s_t are the middle two of the two-step window (s_{t-1}, a_{t-1}, s_t, a_t),
+        # whose outer two are not needed (filled with s_t and a_{t-1})
+        x = g.embed_tokens(observation[:, None].expand(N, 2, -1), prev_action[:, None].expand(N, 2, -1),
+                           (t + torch.arange(-1, 1, device=t.device)).clamp_min(0))[:, 1:3]  # (N, 2, h)
         # slot j holds token 2t - 1 - C + j, which exists iff that index is >= 0; a query of a
         # token before the episode (a_{-1}) may see itself, so that no row is empty
         if self._structure.device != t.device:
@@ -114,22 +113,6 @@ class TrajectoryKVCache:
         kv[:, :, :, :C] = cache
         last = len(g.blocks) - 1
         for layer, block in enumerate(g.blocks):
-            attn = block.attn
-            q, k, v = attn.qkv(block.ln1(x)).chunk(3, dim=-1)  # (N, 2, h) each
-            kv[:, layer, 0, C:], kv[:, layer, 1, C:] = k, v
-            keys, values = kv[:, layer, 0], kv[:, layer, 1]  # (N, C + 2, h)
-            mask = masks[:, layer]  # (N, 2, C + 2)
-            if layer == last:  # only s_t's output is read; a_{t-1} only had to leave its keys
-                q, mask, x = q[:, 1:], mask[:, 1:], x[:, 1:]
-            y = F.scaled_dot_product_attention(
-                _heads(q, attn.n_heads), _heads(keys, attn.n_heads), _heads(values, attn.n_heads),
-                attn_mask=mask[:, None],
-            )  # (N, nh, Lq, hd)
-            x = x + attn.drop(attn.proj(y.transpose(1, 2).reshape(x.shape)))
-            x = block.condition(x, None, latent_kv[:, layer])
+            # the last layer evaluates s_t only: a_{t-1} only had to leave its keys
+            x = block.step(x, kv[:, layer], masks[:, layer], latent_kv[:, layer], last_only=layer == last)
         return g.action_output(x[:, 0]), kv[:, :, :, 2:]
-
-
-def _heads(x: torch.Tensor, n_heads: int) -> torch.Tensor:  # (N, L, h) -> (N, nh, L, hd)
-    N, L, h = x.shape
-    return x.view(N, L, n_heads, h // n_heads).transpose(1, 2)

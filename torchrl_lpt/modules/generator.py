@@ -28,8 +28,7 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from .attention import (flex_attention_available, flex_window_attention, pad_to_blocks, sliding_window_mask,
-                        window_attention_padded)
+from .attention import flex_attention_available, flex_window_attention, sliding_window_attention, sliding_window_mask
 
 __all__ = ["TrajectoryGenerator", "make_trajectory_generator"]
 
@@ -37,6 +36,10 @@ ATTENTION_BACKENDS = ("auto", "blocked", "flex")
 
 
 class _SelfAttention(nn.Module):
+    """Windowed causal self-attention in three steps, :meth:`project` (tokens -> heads), :meth:`attend`
+    (heads -> heads) and :meth:`out` (heads -> tokens): ``forward`` runs them in a row over a sequence,
+    the KV-cache step (:meth:`_Block.step`) puts its cached keys and values between the first two."""
+
     def __init__(self, hidden: int, n_heads: int, window: int, dropout: float, backend: str = "auto"):
         super().__init__()
         self.n_heads, self.window, self.backend = n_heads, window, backend
@@ -44,37 +47,40 @@ class _SelfAttention(nn.Module):
         self.proj = nn.Linear(hidden, hidden)
         self.drop = nn.Dropout(dropout)
 
-    def _split(self, x):  # (B, L, h) -> (B, nh, L, hd)
+    def heads(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, L, h) -> (B, nh, L, hd)``, a view."""
         B, L, h = x.shape
         return x.view(B, L, self.n_heads, h // self.n_heads).transpose(1, 2)
 
-    def forward(
-        self, x: torch.Tensor, token_valid: torch.Tensor | None = None, state_only: bool = False
-    ) -> torch.Tensor:
-        """``(B, L, h) -> (B, L, h)``, or ``(B, ceil(L / 2), h)`` at the state tokens with ``state_only``."""
-        B, L, h = x.shape
-        if token_valid is None and self._flex(x):
-            q, k, v = map(self._split, self.qkv(x).chunk(3, dim=-1))
-            y = flex_window_attention(q, k, v, self.window, state_queries=state_only)  # (B, nh, Lq, hd)
-            return self.drop(self.proj(y.transpose(1, 2).reshape(B, y.shape[2], h)))
-        if token_valid is None and L > 2 * self.window:
-            # Blocked kernel on the padded layout; the projections run on the few padding rows
-            # too, which is cheaper than copying q, k, v into blocks.
-            qkv = self.qkv(pad_to_blocks(x, self.window))  # (B, Lp, 3h)
-            y = self.drop(self.proj(window_attention_padded(qkv, self.n_heads, self.window, state_only)))
-            start = self.window if state_only else 2 * self.window
-            return y[:, start:start + (-(-L // 2) if state_only else L)]
-        q, k, v = map(self._split, self.qkv(x).chunk(3, dim=-1))
-        mask = sliding_window_mask(L, self.window, x.device)
-        if token_valid is not None:
-            # Short left-padded windows (acting): dense mask that also hides padded keys.
-            # Padded queries may see themselves, so no row is empty (an empty row gives NaN).
-            eye = torch.eye(L, dtype=torch.bool, device=x.device)
-            mask = mask & (token_valid[:, None, None, :] | eye)
+    def project(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Queries, keys and values of the (normalised) tokens ``x`` ``(B, L, h)``: each ``(B, nh, L, hd)``."""
+        return tuple(map(self.heads, self.qkv(x).chunk(3, dim=-1)))
+
+    def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None,
+               state_only: bool = False) -> torch.Tensor:
+        """``(B, nh, Lq, hd)``: ``q`` attends to ``k, v`` ``(B, nh, Lk, hd)``.
+
+        ``mask`` ``None``: ``q, k, v`` are one sequence and the sliding-window rule applies (flex_attention
+        or the blocked kernel); otherwise an explicit mask, boolean or additive, broadcast to
+        ``(B, nh, Lq, Lk)`` (left-padded windows, the KV-cache step). ``state_only``: only the queries
+        at the state (even) tokens.
+        """
+        if mask is None and self._flex(q):
+            return flex_window_attention(q, k, v, self.window, state_queries=state_only)
+        if mask is None:
+            return sliding_window_attention(q, k, v, self.window, state_queries=state_only)
         if state_only:
             q, mask = q[:, :, 0::2], mask[..., 0::2, :]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, nh, Lq, hd)
-        return self.drop(self.proj(y.transpose(1, 2).reshape(B, y.shape[2], h)))
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+
+    def out(self, y: torch.Tensor) -> torch.Tensor:
+        """``(B, nh, L, hd) -> (B, L, h)``: heads merged, output projection, dropout."""
+        B, nh, L, hd = y.shape
+        return self.drop(self.proj(y.transpose(1, 2).reshape(B, L, nh * hd)))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, state_only: bool = False) -> torch.Tensor:
+        """``(B, L, h) -> (B, L, h)`` (``(B, ceil(L / 2), h)`` with ``state_only``): the three steps in a row."""
+        return self.out(self.attend(*self.project(x), mask, state_only))
 
     def _flex(self, x: torch.Tensor) -> bool:
         """flex_attention for this input: ``"flex"`` always, ``"auto"`` on CUDA, ``"blocked"`` never."""
@@ -109,6 +115,14 @@ class _CrossAttention(nn.Module):
 
 
 class _Block(nn.Module):
+    """``x + SelfAttn(ln1(x))``, then ``+ CrossAttn(ln2(x), z)``, then ``+ MLP(ln3(x))``.
+
+    Two ways through the self-attention, one wiring: :meth:`self_attend` over a whole sequence
+    (training, the prefix of :meth:`TrajectoryGenerator.log_prob_fn`, the acting window) and
+    :meth:`step` for the newest tokens against cached keys/values (the KV cache); both go on
+    through :meth:`condition`.
+    """
+
     def __init__(self, hidden: int, n_heads: int, window: int, dropout: float, backend: str = "auto"):
         super().__init__()
         self.ln1, self.ln2, self.ln3 = nn.LayerNorm(hidden), nn.LayerNorm(hidden), nn.LayerNorm(hidden)
@@ -118,10 +132,37 @@ class _Block(nn.Module):
             nn.Linear(hidden, 4 * hidden), nn.ReLU(), nn.Linear(4 * hidden, hidden), nn.Dropout(dropout)
         )
 
-    def self_attend(self, x: torch.Tensor, token_valid=None, state_only: bool = False) -> torch.Tensor:
-        """The z-independent half: ``x + attn(ln1(x))``; ``(B, L, h)`` (``(B, L / 2, h)`` with ``state_only``)."""
-        y = self.attn(self.ln1(x), token_valid, state_only)
-        return (x[:, 0::2] if state_only else x) + y
+    def self_attend(self, x: torch.Tensor, token_valid: torch.Tensor | None = None,
+                    state_only: bool = False) -> torch.Tensor:
+        """The z-independent half: ``x + attn(ln1(x))``; ``(B, L, h)`` (``(B, ceil(L / 2), h)`` with ``state_only``).
+
+        ``token_valid`` ``(B, L)``: left-padded windows (acting), padded tokens hidden as keys.
+        """
+        mask = None if token_valid is None else sliding_window_mask(x.shape[1], self.attn.window, x.device, token_valid)
+        return (x[:, 0::2] if state_only else x) + self.attn(self.ln1(x), mask, state_only)
+
+    def step(self, x: torch.Tensor, kv: torch.Tensor, mask: torch.Tensor, latent_kv: torch.Tensor,
+             last_only: bool = False) -> torch.Tensor:
+        """The block on the ``n`` newest tokens ``x`` ``(N, n, h)``, against cached keys and values.
+
+        Args:
+            kv: ``(N, 2, S, h)`` keys, values: the first ``S - n`` slots hold the cached tokens'; the
+                new tokens' are written into the last ``n`` (in place).
+            mask: ``(N, n, S)`` additive (0 / -inf), which slots each new token sees.
+            latent_kv: ``(N, 2, n_z, h)``, the plan's :meth:`_CrossAttention.latent_kv`.
+            last_only: evaluate only the newest token (the last layer: the others only leave keys).
+
+        Returns:
+            ``(N, n, h)``, or ``(N, 1, h)`` with ``last_only``.
+        """
+        n = x.shape[1]
+        q, k, v = self.attn.project(self.ln1(x))  # (N, nh, n, hd)
+        keys, values = self.attn.heads(kv[:, 0]), self.attn.heads(kv[:, 1])  # (N, nh, S, hd), views of kv
+        keys[:, :, -n:], values[:, :, -n:] = k, v
+        if last_only:
+            x, q, mask = x[:, -1:], q[:, :, -1:], mask[:, -1:]
+        x = x + self.attn.out(self.attn.attend(q, keys, values, mask[:, None]))
+        return self.condition(x, None, latent_kv)
 
     def condition(self, x: torch.Tensor, z: torch.Tensor | None, latent_kv: torch.Tensor | None = None) -> torch.Tensor:
         """Cross-attention to the latent tokens ``z`` ``(B, n_z, h)`` (or their ``latent_kv``), then the MLP."""
@@ -251,7 +292,23 @@ class TrajectoryGenerator(nn.Module):
             for m in [self.embed_latent, *(m for b in self.blocks for m in (b.cross.kv, b.cross.proj))]:
                 m.reset_parameters()
 
-    # -- pieces shared by the full forward and the acting path -------------
+    # -- pieces shared by the full forward and the KV-cache step ------------
+    def embed_tokens(self, observation, action, timestep=None) -> torch.Tensor:
+        """Interleaved token embeddings ``(B, 2T, h)``: ``s_1, a_1, s_2, ...`` (timestep ``[B, T]`` or ``[T]`` >= 0,
+        default ``0..T-1``). The full forward and the KV-cache step share it."""
+        B, T, _ = observation.shape
+        if timestep is None:
+            timestep = torch.arange(T, device=observation.device)
+        t_emb = self.embed_timestep(timestep.clamp(max=self.max_timestep - 1))
+        s = self.embed_state((observation - self.obs_loc) / self.obs_scale) + t_emb
+        a = self.embed_action(action)
+        if self.training and self.action_token_dropout > 0:
+            keep = torch.rand(B, T, 1, device=a.device) >= self.action_token_dropout
+            a = a * keep
+        a = a + t_emb
+        x = torch.stack([s, a], dim=2).reshape(B, 2 * T, -1)  # (B, 2T, h)
+        return self.drop(self.ln_in(x))
+
     def embed_z(self, z: torch.Tensor) -> torch.Tensor:
         """``[B, n_z, d_z] -> [B, n_z, hidden]`` latent tokens for cross-attention."""
         if z.shape[-2:] != self.latent_shape:
@@ -290,24 +347,9 @@ class TrajectoryGenerator(nn.Module):
             ``[B, T, action_dim]``: the Gaussian mean (continuous) or logits (discrete).
         """
         self._check(observation, action)
-        x = self._embed(observation, action, timestep)
+        x = self.embed_tokens(observation, action, timestep)
         token_valid = None if valid is None else valid.repeat_interleave(2, dim=1)  # (B, 2T)
         return self.action_output(self._trunk(x, self.embed_z(z), token_valid))
-
-    def _embed(self, observation, action, timestep=None) -> torch.Tensor:
-        """Interleaved token embeddings ``(B, 2T, h)``: ``s_1, a_1, s_2, ...``."""
-        B, T, _ = observation.shape
-        if timestep is None:
-            timestep = torch.arange(T, device=observation.device)
-        t_emb = self.embed_timestep(timestep.clamp(max=self.max_timestep - 1))
-        s = self.embed_state((observation - self.obs_loc) / self.obs_scale) + t_emb
-        a = self.embed_action(action)
-        if self.training and self.action_token_dropout > 0:
-            keep = torch.rand(B, T, 1, device=a.device) >= self.action_token_dropout
-            a = a * keep
-        a = a + t_emb
-        x = torch.stack([s, a], dim=2).reshape(B, 2 * T, -1)  # (B, 2T, h)
-        return self.drop(self.ln_in(x))
 
     def _trunk(self, x, zt, token_valid=None, first_attended: bool = False) -> torch.Tensor:
         """Run the blocks; returns the last layer's output at the state tokens ``(B, T, h)``.
@@ -335,7 +377,8 @@ class TrajectoryGenerator(nn.Module):
         cache = not self.training and not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
         prefix = None
         if cache:
-            prefix = self.blocks[0].self_attend(self._embed(observation, action), state_only=len(self.blocks) == 1)
+            x = self.embed_tokens(observation, action)
+            prefix = self.blocks[0].self_attend(x, state_only=len(self.blocks) == 1)
 
         def log_prob(z: torch.Tensor) -> torch.Tensor:
             if prefix is None:

@@ -34,9 +34,14 @@ class _Mish(torch.autograd.Function):
     sigmoid it already has) and saves only that tensor: the backward is a single
     multiply. Against saving ``x`` and ``t`` and recomputing a sigmoid in the
     backward this halves the memory autograd keeps per Mish and takes the
-    backward from ~7 passes over (by then cache-cold) activations to one: ~12%
-    less time per planning Langevin step of the UNet prior (16 envs, 1 thread).
-    Not twice differentiable (nothing in the package needs that).
+    backward from ~7 passes over (by then cache-cold) activations to one. Against
+    ``F.mish`` (``python -m benchmarks.bench_kernels``, two runs, 1 thread), planning
+    16 envs (20 Langevin steps through the UNet) takes 1.40-1.47x the CPU time with
+    ``F.mish`` for the hopper latent ``(4, 128)`` and 1.06-1.10x for the small profile's
+    ``(4, 16)``; in a training step, where the prior is a small part, the two are
+    within noise (0.94-1.08x): it is kept for planning. Not twice
+    differentiable (nothing in the package needs that). Its equality tests are in
+    ``tests/test_fastpaths.py``.
     """
 
     @staticmethod
