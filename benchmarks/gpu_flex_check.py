@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true")
     args = p.parse_args(argv)
     if not torch.cuda.is_available():
-        print("no CUDA device: this check needs a GPU (the CPU equality test is tests/test_flex_attention.py)")
+        print("no CUDA device: this check needs a GPU (the CPU equality test is tests/core/test_flex_attention.py)")
         return 2
     device = torch.device("cuda")
     print(f"device {torch.cuda.get_device_name()}, torch {torch.__version__}")

@@ -48,8 +48,8 @@ class DenseReferenceGenerator(nn.Module):
         self.latent_shape = generator.latent_shape
         self.obs_dim, self.action_dim = generator.obs_dim, generator.action_dim
 
-    def _check(self, observation, action):
-        self.generator._check(observation, action)
+    def validate_inputs(self, observation, action):
+        self.generator.validate_inputs(observation, action)
 
     def forward(self, observation, action, z, timestep=None):
         g = self.generator

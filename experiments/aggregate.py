@@ -101,6 +101,8 @@ def table(per_seed: dict, meta: dict) -> str:
         lines += ["", "| LPT diagnostic (held-out trajectories) | mean over seeds | per seed |", "| --- | --- | --- |"]
         for k in keys:
             vals = np.array([d.get(k, float("nan")) for d in diags], dtype=float)
+            if not np.isfinite(vals).any():  # a figure the runs predate
+                continue
             mean = np.nanmean(vals) if np.isfinite(vals).any() else float("nan")
             lines.append(f"| `{k}` | {mean:+.4g} | " + ", ".join(f"{x:.3g}" for x in vals) + " |")
     times = [t for t in (per_seed[s].get("train_time_s") for s in seeds) if t is not None]

@@ -1,4 +1,4 @@
-"""One rank of the 2-process gloo run of tests/test_distributed.py (launched by torchrun).
+"""One rank of the 2-process gloo run of tests/core/test_distributed.py (launched by torchrun).
 
 Trains the tiny model of ``CFG`` for ``STEPS`` steps through :func:`torchrl_lpt.train.train`
 and saves, per rank, every batch the loss saw with the ``z0`` it sampled, the gradient of
@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 torch.set_num_threads(1)
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path[:0] = [str(Path(__file__).resolve().parent), str(Path(__file__).resolve().parent / "core")]  # test_train
 
 import torch.distributed as dist  # noqa: E402
 

@@ -292,7 +292,7 @@ class LPTLoss(LossModule):
                 raise ValueError(f"LPTLoss: {k.mask!r} must be [B, T]={tuple(obs.shape[:2])}, got {tuple(mask.shape)}")
             if mask is not None:
                 _check_right_padded(mask.bool(), k.mask)
-            check = getattr(self.action_likelihood, "_check", None)
+            check = getattr(self.action_likelihood, "validate_inputs", None)
             if check is not None and type(self.trajectory_generator) is TensorDictModule:
                 check(obs, action)  # raw data goes straight into the generator: its shapes must fit
         if mask is not None:

@@ -33,7 +33,7 @@ takes 1.17-1.19x the CPU time at K = 20, T = 1000 with autograd differentiating 
 same forward (1.05-1.10x at K = 64, T = 430) and 1.24-1.25x with
 ``F.scaled_dot_product_attention`` on the blocks (1.09-1.15x), two runs of
 ``python -m benchmarks.bench_kernels``; peak memory differs by less than those runs'
-noise (+-7%). Its equality tests are in ``tests/test_core_attention.py``.
+noise (+-7%). Its equality tests are in ``tests/core/test_core_attention.py``.
 
 On CUDA the generator uses :func:`flex_window_attention` instead: PyTorch's
 ``flex_attention`` (compiled) with the same rule as a ``BlockMask``, which skips

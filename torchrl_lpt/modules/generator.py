@@ -346,7 +346,7 @@ class TrajectoryGenerator(nn.Module):
         Returns:
             ``[B, T, action_dim]``: the Gaussian mean (continuous) or logits (discrete).
         """
-        self._check(observation, action)
+        self.validate_inputs(observation, action)
         x = self.embed_tokens(observation, action, timestep)
         token_valid = None if valid is None else valid.repeat_interleave(2, dim=1)  # (B, 2T)
         return self.action_output(self._trunk(x, self.embed_z(z), token_valid))
@@ -373,7 +373,7 @@ class TrajectoryGenerator(nn.Module):
         self-attention -- is computed once here, when that is exact: the module is not
         training (no dropout to redraw) and no parameter would need a gradient through it.
         """
-        self._check(observation, action)
+        self.validate_inputs(observation, action)
         cache = not self.training and not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
         prefix = None
         if cache:
@@ -415,7 +415,9 @@ class TrajectoryGenerator(nn.Module):
             lp = torch.where(mask, lp, torch.zeros((), dtype=lp.dtype, device=lp.device))
         return lp
 
-    def _check(self, observation, action):
+    def validate_inputs(self, observation, action):
+        """Raise ``ValueError`` naming the problem if ``observation`` / ``action`` do not fit this generator
+        (``[B, T, obs_dim]``, and ``[B, T, action_dim]`` or ``[B, T]`` indices when discrete)."""
         if observation.ndim != 3 or observation.shape[-1] != self.obs_dim:
             raise ValueError(
                 f"observation must be [B, T, obs_dim={self.obs_dim}], got {tuple(observation.shape)}"

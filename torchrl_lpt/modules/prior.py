@@ -41,7 +41,7 @@ class _Mish(torch.autograd.Function):
     ``(4, 16)``; in a training step, where the prior is a small part, the two are
     within noise (0.94-1.08x): it is kept for planning. Not twice
     differentiable (nothing in the package needs that). Its equality tests are in
-    ``tests/test_fastpaths.py``.
+    ``tests/core/test_fastpaths.py``.
     """
 
     @staticmethod

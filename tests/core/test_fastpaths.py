@@ -16,7 +16,7 @@ from torchrl_lpt.modules import TrajectoryGenerator, make_prior, make_return_hea
 from torchrl_lpt.modules.cache import TrajectoryKVCache
 from torchrl_lpt.modules.prior import mish as lean_mish
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/ lives at the repo root
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # benchmarks/ lives at the repo root
 from benchmarks.reference import (DenseReferenceGenerator, blocked_attention_autograd,  # noqa: E402
                                   blocked_attention_sdpa, swapped_kernels)
 

@@ -35,7 +35,7 @@ def test_aggregate_merges_runs_by_seed(tmp_path):
     import json
     import sys
     from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
     import aggregate
 
     def run(name, seeds):

@@ -107,7 +107,7 @@ def test_opening_check_decodes_the_visited_positions(dataset):
     import sys
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # benchmarks/ lives at the repo root
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # benchmarks/ lives at the repo root
     from benchmarks.c4_opening_check import visited_positions
     from torchrl_lpt.data import TrajectoryDataset
 

@@ -14,7 +14,7 @@ from torchrl_lpt.presets import get_preset
 from torchrl_lpt.data import Episode, TrajectoryDataset
 from torchrl_lpt.train import load_checkpoint, read_checkpoint, train
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CFG = get_preset("maze2d-umaze", hidden=16, n_heads=2, latent_dim=8, batch_size=2, langevin_steps=2, prior="mlp")
 
 
@@ -120,7 +120,7 @@ KILLED_WRITER = textwrap.dedent("""
 def test_kill_9_during_a_checkpoint_write_leaves_the_previous_one(tmp_path):
     ckpt = tmp_path / "checkpoint.pt"
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER.format(tests=str(ROOT / "tests")), str(ckpt)],
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER.format(tests=str(ROOT / "tests" / "core")), str(ckpt)],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT, env=env)
     try:
         assert proc.stdout.readline().strip() == "WRITING"

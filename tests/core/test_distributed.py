@@ -20,7 +20,7 @@ from torchrl_lpt.train import build_loss, dataset_spec, read_checkpoint, train
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _ddp_worker as worker  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
