@@ -111,14 +111,35 @@ def table(per_seed: dict, meta: dict) -> str:
     return "\n".join(lines)
 
 
+def paired(per_seed: dict, method: str) -> str:
+    """``method`` minus every other method, seed by seed (same seed, same data): mean and the 95 %
+    bootstrap interval of the mean difference, and the per-seed differences."""
+    seeds = sorted(per_seed, key=int)
+    methods = methods_of(per_seed)
+    if method not in methods:
+        raise ValueError(f"--paired {method!r}: not a method of every seed; methods: {methods}")
+    base = np.array([per_seed[s][method]["score"] for s in seeds])
+    lines = [f"{method} minus each method, paired by seed ({len(seeds)} seeds)", "",
+             "| minus | mean difference | 95 % CI (bootstrap over seeds) | per seed |", "| --- | --- | --- | --- |"]
+    for m in methods:
+        if m == method:
+            continue
+        d = base - np.array([per_seed[s][m]["score"] for s in seeds])
+        lo, hi = bootstrap_ci(d)
+        lines.append(f"| {m} | {d.mean():+.2f} | [{lo:+.2f}, {hi:+.2f}] | " + ", ".join(f"{x:+.1f}" for x in d) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+")
     p.add_argument("--out", default=None, help="write the table (Markdown) here")
     p.add_argument("--plot", default=None, help="draw the scores (PNG) here")
+    p.add_argument("--paired", action="append", default=[], metavar="METHOD",
+                   help="also print METHOD minus every other method, paired by seed (repeatable)")
     args = p.parse_args(argv)
     per_seed, meta = load(args.runs)
-    text = table(per_seed, meta)
+    text = "\n\n".join([table(per_seed, meta)] + [paired(per_seed, m) for m in args.paired])
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")

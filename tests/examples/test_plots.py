@@ -65,5 +65,10 @@ def test_aggregate_merges_runs_by_seed(tmp_path):
     per_seed, meta = aggregate.load([f"{new}:LPT", f"{a}:BC"])  # BC has seeds 0, 1 only
     assert aggregate.methods_of(per_seed) == ["LPT"]
     assert "left out, not in every seed: BC" in aggregate.table(per_seed, meta)
+    per_seed, _ = aggregate.load([a, b])  # LPT = s, BC = -s: LPT - BC = 2 s per seed
+    text = aggregate.paired(per_seed, "LPT")
+    assert "| BC | +4.00 |" in text and "+0.0, +2.0, +4.0, +6.0, +8.0" in text
+    with pytest.raises(ValueError, match="not a method of every seed"):
+        aggregate.paired(per_seed, "DT")
     with pytest.raises(ValueError, match="has no method \\['DT'\\]"):
         aggregate.load([f"{a}:DT"])
