@@ -159,3 +159,20 @@ def test_the_shipped_hopper_policies_generate_both_datasets(tmp_path):
         assert minari_io.dataset_summary(locomotion.dataset_id(name), tmp_path)["total_steps"] == 200
     schedule = minari_io.read_metadata("torchrl_lpt/hopper-medium-replay-v0", tmp_path)["torchrl_lpt"]["schedule"]
     assert schedule[0]["policy"] == "uniform random" and len(schedule) > 2
+
+
+
+SHIPPED = sorted(env for env in locomotion.ENVS if (locomotion.POLICY_ROOT / env / "index.json").is_file())
+
+
+@pytest.mark.parametrize("env", SHIPPED)
+def test_the_shipped_medium_policy_runs_like_a_medium_one(env, tmp_path):
+    """The snapshots shipped in the package load, and their medium policy earns a medium-like normalised
+    return (D4RL's medium datasets: hopper ~44, halfcheetah ~40; an untrained policy scores ~0-5)."""
+    index, _ = locomotion.load_policy_index(env)
+    assert index["env_id"] == locomotion.ENVS[env]
+    locomotion.generate(f"{env}-medium", steps=2000, root=tmp_path, n_envs=2, progress=False)  # 1000 steps each
+    ds = TrajectoryDataset.from_minari(f"torchrl_lpt/{env}-medium-v0", root=tmp_path)
+    lo, hi = D4RL_REF_SCORES[env]
+    score = 100 * (float(ds.returns.max()) - lo) / (hi - lo)
+    assert 20 < score < 80, (env, score)
