@@ -5,12 +5,11 @@ observations), so the figures are the actor's own time, tensordict handling incl
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import statistics
 import time
 
-from .common import HOPPER, HOPPER_SPLIT, Table, build_model, make_actor, measure, peak_rss_mb, runner
+from .common import HOPPER, HOPPER_SPLIT, Table, build_model, cli, make_actor, measure, peak_rss_mb, runner
 
 
 def measure_plan(spec: dict) -> dict:
@@ -128,9 +127,4 @@ def tables(*, threads: int = 1, quick: bool = False, tune_malloc: bool = True, i
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--quick", action="store_true")
-    a = p.parse_args()
-    for t in tables(threads=a.threads, quick=a.quick)[0]:
-        print(t.text())
+    cli(__doc__, tables)

@@ -14,10 +14,9 @@ Each stays only while this benchmark shows it pays. Measured against
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 
-from .common import HOPPER, HOPPER_SMALL, Table, runner
+from .common import HOPPER, HOPPER_SMALL, Table, cli, runner
 
 TRAIN_VARIANTS = (("ours", {}), ("attention: autograd", {"attention": "autograd"}),
                   ("attention: sdpa-blocks", {"attention": "sdpa-blocks"}), ("mish: aten", {"mish": "aten"}))
@@ -65,9 +64,4 @@ def tables(*, threads: int = 1, quick: bool = False, tune_malloc: bool = True, i
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--quick", action="store_true")
-    a = p.parse_args()
-    for t in tables(threads=a.threads, quick=a.quick)[0]:
-        print(t.text())
+    cli(__doc__, tables)

@@ -6,11 +6,10 @@ the profiled wall time does not spend inside operators is Python and dispatch ov
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 
-from .common import HOPPER, ModelConfig, Table, make_actor, runner, train_step
+from .common import HOPPER, ModelConfig, Table, cli, make_actor, runner, train_step
 
 CATEGORIES = [
     "MLP GEMMs", "MLP ReLU", "other GEMMs (qkv, proj, cross-attn q/kv/proj, embeddings)",
@@ -129,8 +128,4 @@ def tables(*, threads: int = 1, quick: bool = False, tune_malloc: bool = True, i
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--quick", action="store_true")
-    a = p.parse_args()
-    print(tables(threads=a.threads, quick=a.quick)[0][0].text())
+    cli(__doc__, tables)

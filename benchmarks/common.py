@@ -313,3 +313,15 @@ def _fmt(x) -> str:
             return f"{x:.2f}"
         return f"{x:.3g}"
     return str(x)
+
+
+def cli(doc: str, tables_fn) -> None:
+    """A benchmark script's command line: ``--threads N --quick``, then print every table of ``tables_fn``."""
+    import argparse
+
+    p = argparse.ArgumentParser(description=doc)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--quick", action="store_true")
+    a = p.parse_args()
+    for t in tables_fn(threads=a.threads, quick=a.quick)[0]:
+        print(t.text())

@@ -262,14 +262,20 @@ def test_stale_cache_at_episode_start_changes_nothing():
     assert isinstance(cache, TrajectoryKVCache) and g is cache.generator
 
 
-def test_state_without_plan_keys_is_completed_from_the_plan():
-    actor = _actor(kv_cache_in_rollout=True)  # the cache travels in the tensordict
-    N = 3
+def _first_step(actor, N=3):
+    """The actor's first step on ``N`` fresh envs, and the tensordict of their second step."""
     td = TensorDict({"observation": torch.randn(N, 3), "is_init": torch.ones(N, 1, dtype=torch.bool)}, [N])
     with torch.no_grad():
         out = actor(td)
-        nxt = TensorDict({k: out["next", k] for k in actor.state_keys}, [N])
-        nxt["observation"], nxt["is_init"] = torch.randn(N, 3), torch.zeros(N, 1, dtype=torch.bool)
+    nxt = TensorDict({k: out["next", k] for k in actor.state_keys}, [N])
+    nxt["observation"], nxt["is_init"] = torch.randn(N, 3), torch.zeros(N, 1, dtype=torch.bool)
+    return out, nxt
+
+
+def test_state_without_plan_keys_is_completed_from_the_plan():
+    actor = _actor(kv_cache_in_rollout=True)  # the cache travels in the tensordict
+    out, nxt = _first_step(actor)
+    with torch.no_grad():
         full = actor(nxt.clone())["action"]
         derived = actor(nxt.exclude("lpt_zkv"))["action"]  # e.g. a hand-made state: derived from lpt_z
     torch.testing.assert_close(derived, full)
@@ -278,12 +284,8 @@ def test_state_without_plan_keys_is_completed_from_the_plan():
 def test_actor_held_cache_falls_back_to_the_window_for_envs_it_does_not_hold():
     actor, window = _actor(), _actor(kv_cache=False)
     window.load_state_dict(actor.state_dict())
-    N = 3
-    td = TensorDict({"observation": torch.randn(N, 3), "is_init": torch.ones(N, 1, dtype=torch.bool)}, [N])
+    out, nxt = _first_step(actor)
     with torch.no_grad():
-        out = actor(td)
-        nxt = TensorDict({k: out["next", k] for k in actor.state_keys}, [N])
-        nxt["observation"], nxt["is_init"] = torch.randn(N, 3), torch.zeros(N, 1, dtype=torch.bool)
         ref = window(nxt.exclude("lpt_episode"))["action"]  # the window recompute, same plan and history
         first = actor(nxt.clone())["action"]  # from the actor's cache
         again = actor(nxt.clone())["action"]  # the same step twice: the cache row has moved on

@@ -90,27 +90,15 @@ def winning_cells(stones, mask):
     """Empty cells (playable now or not) that would complete four for ``stones``."""
     # vertical: three stones right below
     r = (stones << _U(1)) & (stones << _U(2)) & (stones << _U(3))
-    # horizontal: shift by one column (H + 1 bits)
-    p = (stones << _U(7)) & (stones << _U(14))
-    r |= p & (stones << _U(21))
-    r |= p & (stones >> _U(7))
-    p = (stones >> _U(7)) & (stones >> _U(14))
-    r |= p & (stones << _U(7))
-    r |= p & (stones >> _U(21))
-    # diagonal going down to the right (shift H)
-    p = (stones << _U(6)) & (stones << _U(12))
-    r |= p & (stones << _U(18))
-    r |= p & (stones >> _U(6))
-    p = (stones >> _U(6)) & (stones >> _U(12))
-    r |= p & (stones << _U(6))
-    r |= p & (stones >> _U(18))
-    # diagonal going up to the right (shift H + 2)
-    p = (stones << _U(8)) & (stones << _U(16))
-    r |= p & (stones << _U(24))
-    r |= p & (stones >> _U(8))
-    p = (stones >> _U(8)) & (stones >> _U(16))
-    r |= p & (stones << _U(8))
-    r |= p & (stones >> _U(24))
+    # horizontal (shift H + 1 bits: one column), diagonal down-right (H), diagonal up-right (H + 2):
+    # the empty cell is at either end of three in a row, or in one of the two inner gaps
+    for s in (_H1, _U(HEIGHT), _U(HEIGHT + 2)):
+        p = (stones << s) & (stones << (_U(2) * s))
+        r |= p & (stones << (_U(3) * s))
+        r |= p & (stones >> s)
+        p = (stones >> s) & (stones >> (_U(2) * s))
+        r |= p & (stones << s)
+        r |= p & (stones >> (_U(3) * s))
     return r & (BOARD_MASK ^ mask)
 
 
