@@ -289,7 +289,8 @@ class TrainingRun:
 
     def mle_step(self, out, sample) -> dict:
         """One AdamW step on ``loss_action + loss_return`` (gradients all-reduced under data parallelism),
-        clipped to ``cfg.grad_clip``, and the schedule's step. Returns the step's metrics.
+        clipped to ``cfg.grad_clip``, and the schedule's step. Returns the step's metrics (floats, but
+        ``grad_norm``: a 0-d tensor, so that the step needs one host sync only).
 
         Raises:
             FloatingPointError: a non-finite loss (on any rank).
@@ -317,8 +318,8 @@ class TrainingRun:
         self.scheduler.step()
         metrics = ddp_metrics if ddp is not None else dict(zip(STEP_METRICS, values))
         metrics["lr"] = self.scheduler.get_last_lr()[0]
-        if grad_norm is not None:
-            metrics["grad_norm"] = float(grad_norm)
+        if grad_norm is not None:  # a 0-d tensor: read when a log row is written, not here (no second sync)
+            metrics["grad_norm"] = grad_norm.detach()
         self._metrics = metrics
         return metrics
 
@@ -364,7 +365,7 @@ class TrainingRun:
         self._n_running += 1
         done, total = self._done, self.total
         if done % self.log_every == 0 or done == total:
-            avg = {f"train/{k}": v / self._n_running for k, v in self._running.items()}
+            avg = {f"train/{k}": float(v) / self._n_running for k, v in self._running.items()}
             self._running, self._n_running = {}, 0
             _log(self.logger, avg, done)
             self.history.append({"step": done, **avg})
