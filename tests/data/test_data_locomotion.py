@@ -176,3 +176,18 @@ def test_the_shipped_medium_policy_runs_like_a_medium_one(env, tmp_path):
     lo, hi = D4RL_REF_SCORES[env]
     score = 100 * (float(ds.returns.max()) - lo) / (hi - lo)
     assert 20 < score < 80, (env, score)
+
+
+def test_every_shipped_policy_file_is_tracked_by_git():
+    """A snapshot that ``.gitignore`` hides is present here but missing from a clean clone (it happened once:
+    the ignore rule's exception still named an old folder)."""
+    import shutil
+    import subprocess
+
+    repo = locomotion.POLICY_ROOT.parents[2]
+    if shutil.which("git") is None or not (repo / ".git").exists():
+        pytest.skip("not a git checkout")
+    files = sorted(str(p.relative_to(repo)) for p in locomotion.POLICY_ROOT.glob("*/*") if p.is_file())
+    assert files
+    ignored = subprocess.run(["git", "check-ignore", "--no-index", *files], cwd=repo, capture_output=True, text=True)
+    assert ignored.stdout.split() == [], f"git ignores shipped files: {ignored.stdout.split()}"
