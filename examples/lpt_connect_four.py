@@ -18,10 +18,11 @@ and the Decision Transformer baseline on the same data (final-return specificati
 same sizes, learning rate, context and number of gradient steps as LPT), (3) play
 ``--games`` games against the stochastic ESPER opponent with
 :func:`~torchrl_lpt.envs.connect_four.policies.play_games`: LPT planned for the target
-return ``y`` (default 1, a win), DT conditioned on the same ``y`` (its most likely legal
-column, and its column sampled from the softmax), and the two behaviour policies of the
-data (specialised, epsilon-greedy optimal), (4) print and write ``results.md`` /
-``results.json``: mean return and win / draw / loss rates, mean ± std over seeds.
+return ``y`` (default 1, a win) and, with the same model, for each ``--sweep-targets``
+value (default -1 and 0: does the score follow the plan's target?), DT conditioned on the
+same ``y`` (its most likely legal column, and its column sampled from the softmax), and
+the two behaviour policies of the data (specialised, epsilon-greedy optimal), (4) print
+and write ``results.md`` / ``results.json``: mean return and win / draw / loss rates, mean ± std over seeds.
 """
 from __future__ import annotations
 
@@ -68,6 +69,9 @@ def parse_args(argv=None):
     p.add_argument("--games", type=int, default=500, help="games per method and seed")
     p.add_argument("--n-envs", type=int, default=64, help="boards played together")
     p.add_argument("--target-return", type=float, default=None, help="LPT's planning target y (default: preset, 1)")
+    p.add_argument("--sweep-targets", type=float, nargs="*", default=[-1.0, 0.0],
+                   help="LPT also plays planned for each of these targets, same model (rows 'LPT (y=...)'; "
+                        "does the score follow y?); none: --sweep-targets with no value")
     p.add_argument("--epsilon", type=float, default=c4_data.EPSILON, help="epsilon of the optimal behaviour policy")
     p.add_argument("--no-behaviour", action="store_true", help="do not score the behaviour policies")
     p.add_argument("--no-dt", action="store_true", help="do not train and score the DT baseline")
@@ -81,6 +85,9 @@ def parse_args(argv=None):
         p.error(f"overrides must be key=value, got {bad}")
     if args.games < 1 or args.n_envs < 1:
         p.error("--games and --n-envs must be >= 1")
+    outside = [y for y in [1.0 if args.target_return is None else args.target_return, *args.sweep_targets] if not -1.0 <= y <= 1.0]
+    if outside:
+        p.error(f"targets must lie in [-1, 1] (a loss ... a win), got {outside}")
     return args
 
 
@@ -123,9 +130,12 @@ def run_seed(seed, args, dataset, cfg, dt_cfg, target, out: Path) -> dict:
     result = train(dataset, cfg, steps=args.train_steps, seed=seed, checkpoint=out / f"seed{seed}" / "checkpoint.pt",
                    progress=not args.quiet)
     train_time = time.perf_counter() - t0
-    actor = make_actor(result.loss, cfg, target_return=target, init_chain=best_chain(result.chains(), dataset.returns))
+    init = best_chain(result.chains(), dataset.returns)
     n_boards = min(args.n_envs, args.games)
-    players = {"LPT": (actor, policy_env(actor, n_boards))}
+    players = {}
+    for y in [target] + [y for y in args.sweep_targets if y != target]:  # one model, planned for each target
+        actor = make_actor(result.loss, cfg, target_return=y, init_chain=init)
+        players["LPT" if y == target else f"LPT (y={y:+g})"] = (actor, policy_env(actor, n_boards))
     dt_time = None
     if not args.no_dt:
         from torchrl_lpt.baselines.dt import train_dt

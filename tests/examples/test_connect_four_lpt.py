@@ -22,6 +22,7 @@ def test_smoke_run_writes_table(smoke):
     table = (out / "results.md").read_text()
     assert "| LPT |" in table and "| specialised |" in table and "| optimal (eps=0.01) |" in table
     assert "| DT |" in table and "| DT (sampled) |" in table
+    assert "| LPT (y=-1) |" in table and "| LPT (y=+0) |" in table  # the default target sweep, same model
     payload = json.loads((out / "results.json").read_text())
     assert payload["dataset"] == "torchrl_lpt/connect-four-v0" and payload["target_return"] == 1.0
     assert payload["train_steps"] == 30 and payload["games"] == 20 and payload["dataset_steps"] >= 2000
@@ -54,3 +55,15 @@ def test_reuses_the_stored_dataset(smoke, capsys):
 def test_bad_override_is_rejected():
     with pytest.raises(SystemExit):
         example.parse_args(["hidden"])
+
+
+def test_a_target_outside_the_game_outcomes_is_rejected(capsys):
+    with pytest.raises(SystemExit):
+        example.parse_args(["--sweep-targets", "-1", "2"])
+    err = capsys.readouterr().err
+    assert "[-1, 1]" in err and "2.0" in err
+
+
+def test_the_sweep_can_be_turned_off():
+    assert example.parse_args(["--sweep-targets"]).sweep_targets == []
+    assert example.parse_args([]).sweep_targets == [-1.0, 0.0]
