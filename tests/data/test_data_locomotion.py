@@ -151,18 +151,24 @@ def test_index_lists_only_shipped_files(policies, tmp_path):
     assert sorted(p.name for p in policies.glob("*.pt")) == sorted(s["file"] for s in index["snapshots"])
 
 
-def test_the_shipped_hopper_policies_generate_both_datasets(tmp_path):
-    index, folder = locomotion.load_policy_index("hopper")  # the package's own series
-    assert index["medium_eval_return"] >= index["medium_return"] == pytest.approx(3234.3 / 3)
-    for name in ("hopper-medium", "hopper-medium-replay"):
+SHIPPED = sorted(env for env in locomotion.ENVS if (locomotion.POLICY_ROOT / env / "index.json").is_file())
+
+
+def test_every_env_has_shipped_policies():
+    """All six datasets regenerate from a fresh clone (issue #14): a series for each of the three envs."""
+    assert SHIPPED == sorted(locomotion.ENVS)
+
+
+@pytest.mark.parametrize("env", SHIPPED)
+def test_the_shipped_policies_generate_both_datasets(env, tmp_path):
+    index, folder = locomotion.load_policy_index(env)  # the package's own series
+    lo, hi = D4RL_REF_SCORES[env]
+    assert index["medium_eval_return"] >= index["medium_return"] == pytest.approx(hi / 3, rel=1e-3)
+    for name in (f"{env}-medium", f"{env}-medium-replay"):
         locomotion.generate(name, steps=200, root=tmp_path, progress=False)
         assert minari_io.dataset_summary(locomotion.dataset_id(name), tmp_path)["total_steps"] == 200
-    schedule = minari_io.read_metadata("torchrl_lpt/hopper-medium-replay-v0", tmp_path)["torchrl_lpt"]["schedule"]
+    schedule = minari_io.read_metadata(f"torchrl_lpt/{env}-medium-replay-v0", tmp_path)["torchrl_lpt"]["schedule"]
     assert schedule[0]["policy"] == "uniform random" and len(schedule) > 2
-
-
-
-SHIPPED = sorted(env for env in locomotion.ENVS if (locomotion.POLICY_ROOT / env / "index.json").is_file())
 
 
 @pytest.mark.parametrize("env", SHIPPED)
