@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The paper-sized maze2d-umaze run that the CPU cannot afford, for a CUDA machine.
 #
-#   bash experiments/gpu_umaze.sh [OUT] [STEPS]       (defaults: runs/gpu_umaze, 20000)
+#   bash experiments/gpu_umaze.sh [OUT] [STEPS] [MAZE]   (defaults: runs/gpu_umaze, 20000, maze2d-umaze)
+#   bash experiments/gpu_umaze.sh runs/gpu_medium 20000 maze2d-medium   # the medium maze, same recipe
 #
 # D4RL's full 1M-step umaze recipe, the paper's umaze architecture (--profile paper: 1 layer,
 # 8 heads, 128 wide, K=32, batch 500 trajectories, 15 Langevin steps from noise / 2 persistent),
@@ -16,7 +17,8 @@
 set -euo pipefail
 OUT=${1:-runs/gpu_umaze}
 STEPS=${2:-20000}
-python examples/lpt_d4rl.py --dataset maze2d-umaze --dataset-steps 1000000 --profile paper --device cuda \
+MAZE=${3:-maze2d-umaze}
+python examples/lpt_d4rl.py --dataset "$MAZE" --dataset-steps 1000000 --profile paper --device cuda \
     --steps "$STEPS" --seeds 0 1 2 3 4 --eval-episodes 50 --n-envs 25 --threads 4 \
     --baseline dt --baseline dt-rtg --baseline bc --out "$OUT" --resume \
     return_sigma=0.1 dt.train_steps="$STEPS" bc.train_steps="$STEPS"
