@@ -68,7 +68,16 @@ def _params(loss) -> dict:
     return {k: v.clone() for k, v in loss.state_dict().items()}
 
 
-def test_ctrl_c_saves_a_checkpoint_and_resume_matches_an_uninterrupted_run(tmp_path):
+@pytest.fixture
+def sigint_as_in_a_terminal():
+    """Python's own Ctrl-C handler, whatever launched pytest: a shell's background job (``cmd &``,
+    ``nohup``) starts with SIGINT ignored, and then training rightly leaves the signal alone."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_ctrl_c_saves_a_checkpoint_and_resume_matches_an_uninterrupted_run(tmp_path, sigint_as_in_a_terminal):
     ds = toy()
     kw = dict(steps=6, seed=1, eval_every=1, checkpoint_every=100, progress=False)
     straight = train(ds, CFG, eval_fn=lambda step, loss, chains: {}, **kw)
@@ -89,6 +98,19 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_matches_an_uninterrupted_run(tmp_p
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
     torch.testing.assert_close(straight.chains()["z0_chain"], resumed.chains()["z0_chain"], rtol=0, atol=0)
+
+
+def test_an_ignored_sigint_stays_ignored(tmp_path):
+    """A job started in the background (SIGINT ignored) is not made interruptible by training."""
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        seen = []
+        train(toy(), CFG, steps=2, eval_every=1, progress=False, checkpoint=tmp_path / "c.pt",
+              eval_fn=lambda step, loss, chains: seen.append(signal.getsignal(signal.SIGINT)) or {})
+        assert seen == [signal.SIG_IGN, signal.SIG_IGN]
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 KILLED_WRITER = textwrap.dedent("""
