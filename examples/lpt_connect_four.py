@@ -22,7 +22,8 @@ return ``y`` (default 1, a win) and, with the same model, for each ``--sweep-tar
 value (default -1 and 0: does the score follow the plan's target?), DT conditioned on the
 same ``y`` (its most likely legal column, and its column sampled from the softmax), and
 the two behaviour policies of the data (specialised, epsilon-greedy optimal), (4) print
-and write ``results.md`` / ``results.json``: mean return and win / draw / loss rates, mean ± std over seeds.
+and write ``results.md`` / ``results.json``: mean return and win / draw / loss rates,
+mean ± std over seeds.
 """
 from __future__ import annotations
 
@@ -85,7 +86,8 @@ def parse_args(argv=None):
         p.error(f"overrides must be key=value, got {bad}")
     if args.games < 1 or args.n_envs < 1:
         p.error("--games and --n-envs must be >= 1")
-    outside = [y for y in [1.0 if args.target_return is None else args.target_return, *args.sweep_targets] if not -1.0 <= y <= 1.0]
+    targets = [1.0 if args.target_return is None else args.target_return, *args.sweep_targets]
+    outside = [y for y in targets if not -1.0 <= y <= 1.0]
     if outside:
         p.error(f"targets must lie in [-1, 1] (a loss ... a win), got {outside}")
     return args

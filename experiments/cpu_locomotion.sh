@@ -8,10 +8,11 @@
 #   bash experiments/cpu_locomotion.sh runs/probe 4 halfcheetah-medium-replay     # time it first
 #
 # Budget measured here (2 shared cores, --threads 1): the small profile trains at about 4 s per step on
-# halfcheetah-medium-replay (every trajectory is 1000 steps), about 1.0-1.8 s on hopper-medium-replay;
-# one hopper seed with every baseline took about 31 min, so a halfcheetah seed is about 50 min and the
-# 5 seeds about 4 h. Resumable (--resume): run it again and finished seeds are kept.
-# Datasets regenerate from the shipped SAC snapshots (docs/data.md); walker2d-* needs its snapshots.
+# halfcheetah-medium-replay (every trajectory is 1000 steps), 3.2-3.3 s on walker2d-medium-replay,
+# 1.0-1.8 s on hopper-medium-replay; one hopper seed with every baseline took about 31 min, so a
+# halfcheetah or walker2d seed is about 45-50 min and the 5 seeds about 4 h. Resumable (--resume): run
+# it again and finished seeds are kept (an interrupted seed resumes from its checkpoint).
+# The datasets regenerate from the shipped SAC snapshots (docs/data.md).
 set -euo pipefail
 OUT=${1:-runs/locomotion}
 STEPS=${2:-600}

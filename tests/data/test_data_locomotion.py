@@ -161,9 +161,9 @@ def test_every_env_has_shipped_policies():
 
 @pytest.mark.parametrize("env", SHIPPED)
 def test_the_shipped_policies_generate_both_datasets(env, tmp_path):
-    index, folder = locomotion.load_policy_index(env)  # the package's own series
-    lo, hi = D4RL_REF_SCORES[env]
-    assert index["medium_eval_return"] >= index["medium_return"] == pytest.approx(hi / 3, rel=1e-3)
+    index, _ = locomotion.load_policy_index(env)  # the package's own series
+    expert = D4RL_REF_SCORES[env][1]
+    assert index["medium_eval_return"] >= index["medium_return"] == pytest.approx(expert / 3, rel=1e-3)
     for name in (f"{env}-medium", f"{env}-medium-replay"):
         locomotion.generate(name, steps=200, root=tmp_path, progress=False)
         assert minari_io.dataset_summary(locomotion.dataset_id(name), tmp_path)["total_steps"] == 200
