@@ -50,7 +50,7 @@ from torchrl_lpt import plots
 from torchrl_lpt.checkpoint import atomic_save
 from torchrl_lpt.config import apply_overrides
 from torchrl_lpt.data import CropToLongest, TrajectoryDataset, minari_io
-from torchrl_lpt.diagnostics import diagnose_dataset
+from torchrl_lpt.diagnostics import diagnose_dataset, unstable_guidance
 from torchrl_lpt.distributed import launched_by_torchrun, setup as setup_distributed
 from torchrl_lpt.eval import aggregate_seeds, evaluate
 from torchrl_lpt.factory import best_chain, dataset_spec, make_actor, resolve_target, return_scale
@@ -296,6 +296,9 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)))
     print(f"seed {seed} plan diagnostics ({'held-out' if heldout is not None else 'training'} trajectories): "
           + diagnostics["LPT"].format())
+    warning = unstable_guidance(diagnostics["LPT"], diagnostics["LPT-EI"], float(dataset.returns.float().std()))
+    if warning:
+        print(f"warning: seed {seed}, LPT-EI: {warning}")
     scores, rollouts = {}, {}
     for label, w in (("LPT", cfg.guidance_weight), ("LPT-EI", cfg.guidance_weight_ei)):
         actor = make_actor(result.loss, cfg, target_return=target, guidance_weight=w, init_chain=init)
@@ -389,8 +392,14 @@ def write_table(out: Path, dataset, dataset_id, cfg, target, per_seed: dict, met
               f"{np.mean([d.info_gain for d in gains]):+.4f} nats/step own posterior vs prior z, "
               f"{np.mean([d.info_gain_future for d in gains]):+.4f} for a plan inferred from the first half "
               f"of a trajectory on its second half; planned z on the top trajectories "
-              f"{np.mean([d.plan_gain_top for d in gains]):+.4f} nats/step (0 = the plan is ignored; "
-              f"torchrl_lpt.diagnostics)"]
+              f"{np.mean([d.plan_gain_top for d in gains]):+.4f} nats/step (0 = the plan is ignored; another "
+              f"top trajectory's posterior: {np.mean([d.posterior_gain_top_other for d in gains]):+.4f}, "
+              f"their own: {np.mean([d.posterior_gain_top for d in gains]):+.4f}; torchrl_lpt.diagnostics)"]
+    return_std = float(dataset.returns.float().std())
+    for seed, v in per_seed.items():
+        warning = unstable_guidance(v["diagnostics"]["LPT"], v["diagnostics"]["LPT-EI"], return_std)
+        if warning:
+            lines += ["", f"**Warning (seed {seed}, LPT-EI):** {warning}"]
     table = "\n".join(lines)
     (out / "results.md").write_text(table + "\n")
     payload = {"dataset": dataset_id, "score_label": label, "target_return": target, "config": cfg.to_dict(),

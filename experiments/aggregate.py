@@ -95,16 +95,19 @@ def table(per_seed: dict, meta: dict) -> str:
                      + ", ".join(f"{x:.1f}" for x in scores) + " |")
     diags = [per_seed[s]["diagnostics"]["LPT"] for s in seeds if "diagnostics" in per_seed[s]]
     if diags:
-        keys = ["info_gain", "info_gain_sq_error", "info_gain_future", "info_gain_other", "chain_distance_ratio", "energy_start",
-                "energy_end", "plan_gain_top", "plan_gain_top_matched", "posterior_gain_top", "plan_return_pred", "top_posterior_return_pred",
-                "plan_z0_norm", "posterior_z0_norm"]
-        lines += ["", "| LPT diagnostic (held-out trajectories) | mean over seeds | per seed |", "| --- | --- | --- |"]
+        keys = ["info_gain", "info_gain_sq_error", "info_gain_future", "info_gain_other", "chain_distance_ratio",
+                "energy_start", "energy_end", "plan_gain_top", "plan_gain_top_matched", "posterior_gain_top_other",
+                "posterior_gain_top", "plan_return_pred", "top_posterior_return_pred", "plan_z0_norm",
+                "posterior_z0_norm"]
+        lines += ["", "| LPT diagnostic (held-out trajectories) | mean over seeds | 95 % CI | per seed |",
+                  "| --- | --- | --- | --- |"]
         for k in keys:
             vals = np.array([d.get(k, float("nan")) for d in diags], dtype=float)
             if not np.isfinite(vals).any():  # a figure the runs predate
                 continue
-            mean = np.nanmean(vals) if np.isfinite(vals).any() else float("nan")
-            lines.append(f"| `{k}` | {mean:+.4g} | " + ", ".join(f"{x:.3g}" for x in vals) + " |")
+            finite = vals[np.isfinite(vals)]
+            ci = "n/a" if len(finite) < 2 else "[{:+.3g}, {:+.3g}]".format(*bootstrap_ci(finite))
+            lines.append(f"| `{k}` | {finite.mean():+.4g} | {ci} | " + ", ".join(f"{x:.3g}" for x in vals) + " |")
     times = [t for t in (per_seed[s].get("train_time_s") for s in seeds) if t is not None]
     if times:
         lines += ["", f"LPT training wall time per seed: {min(times):.0f}-{max(times):.0f} s"]

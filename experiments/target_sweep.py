@@ -10,6 +10,7 @@ posteriors' norm, from the stored chains), and the normalised score of the actor
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 from pathlib import Path
@@ -38,11 +39,19 @@ def main(argv=None):
     p.add_argument("--weights", type=float, nargs="+", default=[1.0, 3.0])
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--plan-init", choices=["chain", "noise"], default=None, help="default: the run's config")
+    p.add_argument("--plan-step-size", type=float, default=None, help="planning Langevin step (default: the run's)")
+    p.add_argument("--plan-steps", type=int, default=None, help="planning Langevin steps (default: the run's)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
+    if args.plan_step_size is not None and not args.plan_step_size > 0:
+        p.error(f"--plan-step-size must be > 0, got {args.plan_step_size}")
+    if args.plan_steps is not None and args.plan_steps < 1:
+        p.error(f"--plan-steps must be >= 1, got {args.plan_steps}")
     torch.set_num_threads(1)
     loss, cfg, state = load_checkpoint(args.checkpoint)
     loss.eval()
+    cfg = dataclasses.replace(cfg, plan_step_size=args.plan_step_size or cfg.plan_step_size,
+                              plan_langevin_steps=args.plan_steps or cfg.plan_langevin_steps)
     full = TrajectoryDataset.from_minari(state["spec"]["source"], root=args.root)
     n_train = state["spec"]["n_traj"]
     train = full if n_train == len(full) else full.split((len(full) - n_train) / len(full), seed=0)[0]
@@ -50,7 +59,8 @@ def main(argv=None):
     post_norm = float(state["chains"]["z0_chain"][state["chains"]["z0_chain_valid"]].flatten(1).norm(dim=1).mean())
     make_env, _ = example_env_factory()(train, state["spec"]["source"], args.root)
     rows = []
-    print(f"training posteriors ||z0|| {post_norm:.2f}; data returns max {float(train.returns.max()):g}")
+    print(f"training posteriors ||z0|| {post_norm:.2f}; data returns max {float(train.returns.max()):g}; planning: "
+          f"{cfg.plan_langevin_steps} Langevin steps of {cfg.plan_step_size:g}")
     print("| y | w | r(U(z)) | ||z0|| | score | return | success |\n| --- | --- | --- | --- | --- | --- | --- |")
     for t in args.targets:
         y = float(torch.quantile(train.returns.float(), float(t[1:]))) if t.startswith("q") else resolve_target(
@@ -73,7 +83,8 @@ def main(argv=None):
                   f"{row['return_mean']:.1f} | {success} |", flush=True)
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"posterior_z0_norm": post_norm, "rows": rows}, f, indent=2)
+            json.dump({"posterior_z0_norm": post_norm, "plan_step_size": cfg.plan_step_size,
+                       "plan_langevin_steps": cfg.plan_langevin_steps, "rows": rows}, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -75,7 +75,9 @@ class LPTConfig:
             spread. The official scales were chosen for D4RL's returns; on data whose returns spread
             much less (our generated hopper medium-replay: std 169) ``return_sigma=1`` at scale 1000 is
             6 standard deviations and the return head ignores ``z`` (docs/example.md).
-        plan_langevin_steps, plan_step_size: the planning sampler (official: 20 steps).
+        plan_langevin_steps, plan_step_size: the planning sampler (official: 20 steps). A return head that
+            is sharp in ``z`` (``return_scale="std"`` with a small ``return_sigma``) can make the official step
+            overshoot at ``w > 1``; a tenth of the step with ten times the steps is stable (docs/example.md).
         plan_init: ``"chain"`` (start from the best training trajectory's chain, as the
             official code) or ``"noise"`` (as the paper's text).
         guidance_weight: ``w`` of plain LPT (1). guidance_weight_ei: ``w`` of LPT-EI.

@@ -23,11 +23,16 @@ a set of trajectories (held-out ones, when you have them) and on the top-return 
   ``r(U(z))`` against the target and against the top trajectories' posteriors, ``||z0||``
   of plans against posteriors (a plan far outside the posteriors' norm is off the
   manifold the generator was trained on), and ``plan_gain_top``: the top trajectories'
-  action log-likelihood under planned ``z`` minus that under prior ``z`` (nats/step).
+  action log-likelihood under planned ``z`` minus that under prior ``z`` (nats/step; the
+  mean over 8 prior draws).
   Positive means planning for ``y`` moves the policy towards the high-return behaviour.
   ``plan_gain_top_matched`` is the same with each top trajectory's plan inferred for *its own*
   return instead of ``y``: it separates "planning does not reach the behaviour of a return" from
   "the target ``y`` is not the top trajectories' return" (``y`` is often the data's single best).
+  ``posterior_gain_top_other`` scores each top trajectory under *another* top trajectory's posterior:
+  what a plan that knows the return but not the trajectory (its start, its route) can hope for. Where
+  the best trajectories differ in what the return does not tell (a maze with random starts), it is
+  well below ``posterior_gain_top``, and that gap is not planning's to close.
 
 Run it from Python (``plan_diagnostics(loss, trajectories, target_return=y)``) or on a
 finished run: ``python -m torchrl_lpt.diagnostics RUN_DIR/seed0/checkpoint.pt [--heldout ID]``.
@@ -47,7 +52,7 @@ from tensordict import TensorDict, TensorDictBase
 from .langevin import eval_mode, frozen_parameters, infer_plan, langevin_sample
 
 __all__ = ["PlanDiagnostics", "plan_diagnostics", "diagnose_dataset", "posterior_chains", "action_log_prob_per_step",
-           "crop_batch", "main"]
+           "crop_batch", "unstable_guidance", "main"]
 
 
 @dataclass
@@ -73,6 +78,7 @@ class PlanDiagnostics:
     info_gain_sq_error: float  # info_gain as the drop in squared action error per step (continuous; NaN if discrete)
     info_gain_future: float  # z inferred from the first half of each trajectory, scored on its second half, nats/step
     plan_gain_top_matched: float = float("nan")  # top trajectories: z planned for their own returns vs prior z
+    posterior_gain_top_other: float = float("nan")  # top trajectories: another top trajectory's posterior vs prior z
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -88,8 +94,32 @@ class PlanDiagnostics:
                 f"r(U(z))={d.plan_return_pred:.3g} (top trajectories: return {d.top_return_mean:.3g}, their "
                 f"posteriors predict {d.top_posterior_return_pred:.3g}), ||z0|| plan {d.plan_z0_norm:.2f} vs "
                 f"posterior {d.posterior_z0_norm:.2f}; top trajectories' gain: planned z {d.plan_gain_top:+.4f}, "
-                f"planned for their own returns {d.plan_gain_top_matched:+.4f}, own posterior {d.posterior_gain_top:+.4f} "
-                f"nats/step")
+                f"planned for their own returns {d.plan_gain_top_matched:+.4f}, another top trajectory's posterior "
+                f"{d.posterior_gain_top_other:+.4f}, own posterior {d.posterior_gain_top:+.4f} nats/step")
+
+
+def unstable_guidance(plain: PlanDiagnostics, guided: PlanDiagnostics, return_std: float) -> str | None:
+    """A warning when the plans of the larger guidance weight predict a return farther from ``y`` than those of
+    the smaller one (by more than ``return_std``, the training returns' spread), else None.
+
+    Raising ``w`` multiplies the return term's pull towards ``y``; a sampler that follows it brings
+    ``r(U(z))`` closer. Farther means the chain overshot: with a return head that is sharp in ``z`` (e.g.
+    ``return_scale="std"``) a step of the official size jumps past the target into the flat region where
+    the head predicts the data's common return, and stays there (docs/example.md, "maze2d-medium with
+    the return at the data's spread"). A smaller ``plan_step_size`` with more ``plan_langevin_steps`` fixes it.
+    """
+    if not return_std >= 0:
+        raise ValueError(f"return_std must be >= 0, got {return_std}")
+    y = plain.target_return
+    if guided.target_return != y:
+        raise ValueError(f"the two diagnostics planned for different targets: {y} and {guided.target_return}")
+    off_plain, off_guided = abs(plain.plan_return_pred - y), abs(guided.plan_return_pred - y)
+    if off_guided <= off_plain + return_std:
+        return None
+    return (f"the plans of the larger guidance weight predict r(U(z)) = {guided.plan_return_pred:.4g} for y = {y:g}, "
+            f"farther from y than the smaller weight's ({plain.plan_return_pred:.4g}; ||z0|| {guided.plan_z0_norm:.2f} "
+            f"against {plain.plan_z0_norm:.2f}): its planning chain overshoots. Plan with a smaller step and more "
+            f"steps, e.g. plan_step_size=<a tenth> plan_langevin_steps=<10x> (docs/example.md)")
 
 
 def crop_batch(batch: TensorDictBase, mask_key="mask", step_keys=None) -> TensorDictBase:
@@ -154,7 +184,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
                      guidance_weight: float | Sequence[float] = 1.0,
                      top: TensorDictBase | None = None, n_chains: int = 2, posterior_steps: int = 30,
                      plan_steps: int = 20, plan_step_size: float | None = None, plan_init: torch.Tensor | None = None,
-                     seed: int = 0) -> PlanDiagnostics:
+                     prior_draws: int = 8, seed: int = 0) -> PlanDiagnostics:
     """Measure whether a trained LPT's plan carries information (see the module docstring).
 
     Args:
@@ -170,6 +200,8 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         n_chains, posterior_steps: posterior chains per trajectory and their length (from noise).
         plan_steps, plan_step_size, plan_init: the planning sampler (``plan_init`` ``[*latent_shape]``,
             e.g. the best training trajectory's chain; default noise).
+        prior_draws: prior plans per top trajectory; the ``*_gain_top*`` figures are against their mean
+            log-likelihood.
         seed: seeds every random draw, so two calls on the same model agree.
     """
     several = not isinstance(guidance_weight, (int, float))
@@ -179,6 +211,8 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     B = trajectories.batch_size[0] if trajectories.batch_dims else 0
     if B < 2:
         raise ValueError(f"plan_diagnostics needs at least 2 trajectories, got {B}")
+    if prior_draws < 1:
+        raise ValueError(f"prior_draws must be >= 1, got {prior_draws}")
     if n_chains < 2:
         raise ValueError(f"n_chains must be >= 2 (identifiability compares two chains per trajectory), got {n_chains}")
     if not math.isfinite(float(target_return)):
@@ -229,9 +263,14 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
                               z0_init=None if init is None else init.clone(), generator=g)
 
     plans = [plan(torch.full((n_top,), float(target_return)), w) for w in weights]
-    z_prior_top = _z(loss, torch.randn((n_top, *loss.latent_shape), generator=g))
-    matched = [plan(y_top, w) for w in weights]  # drawn after the rest: the other figures stay as before
-    lp_top_prior = action_log_prob_per_step(loss, top, z_prior_top)
+    matched = [plan(y_top, w) for w in weights]
+    # the top trajectories' baseline: the mean over prior_draws prior plans (one draw made the gains
+    # noisy by +-0.03 nats/step on 32 maze trajectories), from draws of its own, so that it does not
+    # depend on how many plans were drawn before it
+    g_prior = torch.Generator().manual_seed(seed + 1)
+    lp_top_prior = torch.stack([
+        action_log_prob_per_step(loss, top, _z(loss, torch.randn((n_top, *loss.latent_shape), generator=g_prior)))
+        for _ in range(prior_draws)]).mean(0)
     with torch.no_grad():
         top_pred = loss.predict_return(z_top).mean()
     shared = dict(
@@ -246,6 +285,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         top_posterior_return_pred=float(top_pred),
         posterior_z0_norm=float(flat[0].norm(dim=-1).mean()),
         posterior_gain_top=float((action_log_prob_per_step(loss, top, z_top) - lp_top_prior).mean()),
+        posterior_gain_top_other=float((action_log_prob_per_step(loss, top, z_top.roll(1, 0)) - lp_top_prior).mean()),
         # nats depend on the likelihood's sigma_a; ||a - mu||^2 does not: compare models with this
         info_gain_future=float(gain_future.mean()),
         info_gain_sq_error=float("nan") if gen.discrete else float((lp_own - lp_prior).mean()) * 2 * gen.action_std**2,
@@ -296,6 +336,9 @@ def main(argv=None) -> int:
     p.add_argument("--heldout-root", default=None, help="Minari root of --heldout (default: --root)")
     p.add_argument("--target-return", default=None, help="planning target y: a number, 'data_max', 'ref_max', 'env_target'")
     p.add_argument("--guidance-weight", type=float, default=1.0, help="w of the planning target (LPT-EI: > 1)")
+    p.add_argument("--plan-init", choices=("chain", "noise"), default=None,
+                   help="start of the planning chain: the best training trajectory's chain or noise "
+                        "(default: the checkpoint's plan_init)")
     p.add_argument("--n-traj", type=int, default=128)
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = p.parse_args(argv)
@@ -320,7 +363,7 @@ def main(argv=None) -> int:
         target = resolve_target(args.target_return, cfg, {"return_max": float(dataset.returns.max())},
                                 dataset.ref_scores)
         chains = state["chains"]
-        init = best_chain(chains, dataset.returns) if cfg.plan_init == "chain" else None
+        init = best_chain(chains, dataset.returns) if (args.plan_init or cfg.plan_init) == "chain" else None
         d = diagnose_dataset(loss.eval(), dataset, target_return=target, heldout=heldout, n_traj=args.n_traj,
                              guidance_weight=args.guidance_weight, plan_init=init,
                              plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size)

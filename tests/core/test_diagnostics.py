@@ -31,6 +31,7 @@ def test_a_generator_blind_to_z_has_exactly_zero_information_gain():
     d = plan_diagnostics(loss.eval(), two_mode_dataset(16), target_return=1.0, posterior_steps=5, plan_steps=5)
     assert d.info_gain == 0.0 and d.info_gain_other == 0.0 and d.info_gain_future == 0.0
     assert d.plan_gain_top == 0.0 and d.posterior_gain_top == 0.0 and d.plan_gain_top_matched == 0.0
+    assert d.posterior_gain_top_other == 0.0
 
 
 def test_information_gain_is_the_per_step_log_likelihood_difference():
@@ -64,10 +65,33 @@ def test_when_only_the_plan_tells_the_mode_the_diagnostics_see_it():
     assert abs(d.plan_return_pred - 1.0) < 0.3, d
     # planned for their own returns (about 1) the same holds
     assert d.plan_gain_top_matched > 0.5 * d.posterior_gain_top, d
+    # every top trajectory is mode A: another one's posterior tells as much as its own
+    assert d.posterior_gain_top_other > 0.5 * d.posterior_gain_top, d
     # a target that is not the top trajectories' return (y = 0, the other mode) plans the other
     # behaviour: the top trajectories get less likely than under a prior plan; the matched plan does not care
     low = plan_diagnostics(loss, held, target_return=0.0, posterior_steps=30, plan_steps=50)
     assert low.plan_gain_top < 0 < 0.5 * low.posterior_gain_top < low.plan_gain_top_matched, low
+
+
+def test_when_the_best_trajectories_differ_in_what_the_return_does_not_tell_no_plan_from_y_fits_them():
+    # two behaviours earn y = 1 (push +0.8 or -0.8), a third earns y = 0 (push 0); states tell nothing.
+    # Each top trajectory's own posterior knows its sign; another top trajectory's posterior, or a
+    # plan for y = 1, has the wrong sign about half the time: the gap is not planning's to close.
+    def three_groups(n):
+        group = torch.arange(n) % 3
+        push = torch.tensor([0.8, -0.8, 0.0])[group]
+        data = two_mode_dataset(n)
+        data["action"] = (push[:, None, None] + 0.1 * torch.randn(n, 8, 1)).clamp(-1, 1)
+        data["return"] = (group < 2).float() + 0.05 * torch.randn(n)
+        return data
+
+    torch.manual_seed(0)
+    loss = make_loss(latent_init="default")
+    fit(loss, three_groups(96), steps=150)
+    d = plan_diagnostics(loss, three_groups(48), target_return=1.0, posterior_steps=30, plan_steps=50)
+    assert d.posterior_gain_top > 0.15, d
+    assert d.posterior_gain_top_other < 0.5 * d.posterior_gain_top, d
+    assert d.plan_gain_top < 0.5 * d.posterior_gain_top, d
 
 
 def test_bad_input_is_named():
@@ -76,6 +100,8 @@ def test_bad_input_is_named():
         plan_diagnostics(loss, two_mode_dataset(1), target_return=1.0)
     with pytest.raises(ValueError, match="target_return must be finite"):
         plan_diagnostics(loss, two_mode_dataset(4), target_return=float("nan"))
+    with pytest.raises(ValueError, match="prior_draws must be >= 1, got 0"):
+        plan_diagnostics(loss, two_mode_dataset(4), target_return=1.0, prior_draws=0)
 
 
 def test_one_step_trajectories_are_diagnosed():
@@ -100,9 +126,30 @@ def test_several_guidance_weights_share_the_posterior_and_plan_each():
         b, c = both[1].to_dict()[f], one.to_dict()[f]
         if not f.startswith("plan_"):
             assert a == b, f
-        # the prior plan of the top trajectories is drawn after every plan: the gains against it differ
-        if f not in ("plan_gain_top", "posterior_gain_top", "plan_gain_top_matched"):
+        # the top trajectories' prior baseline has draws of its own: only the plans for their own returns,
+        # drawn after every weight's plan, differ from a call with w1 alone
+        if f != "plan_gain_top_matched":
             assert a == c, f
     assert both[1].plan_return_pred > both[0].plan_return_pred
     with pytest.raises(ValueError, match="non-empty sequence"):
         plan_diagnostics(loss, data, guidance_weight=(), **kw)
+
+
+def test_guidance_that_moves_the_plans_away_from_the_target_is_named():
+    from dataclasses import replace
+    from torchrl_lpt.diagnostics import unstable_guidance
+
+    loss = make_loss().eval()
+    base = replace(plan_diagnostics(loss, two_mode_dataset(4), target_return=1.0, posterior_steps=2, plan_steps=2),
+                   target_return=52.0)
+    plain, closer, away = (replace(base, plan_return_pred=r) for r in (49.7, 51.5, 3.4))  # maze2d-medium, w = 1 / 3
+    assert unstable_guidance(plain, closer, return_std=8.7) is None
+    assert unstable_guidance(replace(base, plan_return_pred=31.6), replace(base, plan_return_pred=44.4), 8.7) is None
+    assert unstable_guidance(plain, replace(base, plan_return_pred=41.5), return_std=8.7) is None  # within the spread
+    warning = unstable_guidance(plain, away, return_std=8.7)
+    assert "r(U(z)) = 3.4 for y = 52, farther from y than the smaller weight's (49.7" in warning
+    assert "plan_step_size" in warning and "plan_langevin_steps" in warning
+    with pytest.raises(ValueError, match="different targets: 52.0 and 10.0"):
+        unstable_guidance(plain, replace(away, target_return=10.0), 8.7)
+    with pytest.raises(ValueError, match="return_std must be >= 0"):
+        unstable_guidance(plain, away, float("nan"))

@@ -86,6 +86,23 @@ def test_diagnostics_cli_reads_the_run(smoke, capsys):
     assert "no checkpoint" in capsys.readouterr().err
 
 
+def test_diagnostics_cli_plans_from_the_chain_or_from_noise(smoke, capsys):
+    from torchrl_lpt.diagnostics import main as diagnose
+
+    root, out, _ = smoke
+    ckpt = [str(out / "seed0" / "checkpoint.pt"), "--root", str(root), "--n-traj", "4", "--json"]
+    figures = {}
+    for init in ("chain", "noise"):
+        assert diagnose(ckpt + ["--plan-init", init]) == 0
+        figures[init] = json.loads(capsys.readouterr().out)
+    # the posterior figures are drawn before the plan and agree; the plans start elsewhere and do not
+    assert figures["chain"]["info_gain"] == figures["noise"]["info_gain"]
+    assert figures["chain"]["plan_z0_norm"] != figures["noise"]["plan_z0_norm"]
+    with pytest.raises(SystemExit):
+        diagnose(ckpt + ["--plan-init", "best"])
+    assert "invalid choice: 'best'" in capsys.readouterr().err
+
+
 def test_resume_continues_from_the_checkpoint_step(smoke, tmp_path, capsys):
     root, out, _ = smoke
     run = tmp_path / "run"

@@ -72,3 +72,27 @@ def test_aggregate_merges_runs_by_seed(tmp_path):
         aggregate.paired(per_seed, "DT")
     with pytest.raises(ValueError, match="has no method \\['DT'\\]"):
         aggregate.load([f"{a}:DT"])
+
+
+def test_aggregate_gives_each_diagnostic_its_interval_over_seeds(tmp_path):
+    import json
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "experiments"))
+    import aggregate
+    import numpy as np
+    from torchrl_lpt.eval import bootstrap_ci
+
+    gains = [0.01, 0.05, 0.03, 0.02, 0.04]
+    per_seed = {str(s): {"LPT": {"score": 1.0, "success": None},
+                         # a figure an older run of seed 0 predates is averaged over the other seeds
+                         "diagnostics": {"LPT": {"plan_gain_top": g} | ({} if s == 0 else {"posterior_gain_top_other": g})}}
+                for s, g in enumerate(gains)}
+    (tmp_path / "results.json").write_text(json.dumps(
+        {"dataset": "x", "score_label": "normalized score", "target_return": 1.0, "episodes": 2, "train_steps": 3,
+         "per_seed": per_seed}))
+    text = aggregate.table(*aggregate.load([tmp_path]))
+    lo, hi = bootstrap_ci(np.array(gains))
+    assert f"| `plan_gain_top` | +0.03 | [{lo:+.3g}, {hi:+.3g}] | 0.01, 0.05, 0.03, 0.02, 0.04 |" in text
+    assert "| `posterior_gain_top_other` | +0.035 |" in text and "nan, 0.05, 0.03" in text
+    assert "`info_gain`" not in text  # no seed has it
