@@ -76,7 +76,8 @@ def main(argv=None):
             row = {"target": t, "y": y, "w": w, "plan_return_pred": pred,
                    "plan_z0_norm": float(z0.flatten(1).norm(dim=1).mean()), "score": r.score,
                    "return_mean": float(r.returns.mean()), "returns": r.returns.tolist(),
-                   "success": None if r.success is None else float(r.success.mean())}
+                   "success": None if r.success is None else float(r.success.mean()),
+                   "successes": None if r.success is None else r.success.astype(bool).tolist()}
             rows.append(row)
             success = "-" if row["success"] is None else f"{row['success']:.0%}"
             print(f"| {t} ({y:.3g}) | {w:g} | {pred:.3g} | {row['plan_z0_norm']:.2f} | {r.score:.1f} | "

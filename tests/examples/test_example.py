@@ -103,6 +103,28 @@ def test_diagnostics_cli_plans_from_the_chain_or_from_noise(smoke, capsys):
     assert "invalid choice: 'best'" in capsys.readouterr().err
 
 
+def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("target_sweep", ROOT / "experiments" / "target_sweep.py")
+    sweep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweep)
+    root, out, _ = smoke
+    ckpt = [str(out / "seed0" / "checkpoint.pt"), "--root", str(root)]
+    with pytest.raises(SystemExit):
+        sweep.main(ckpt + ["--plan-steps", "0"])
+    assert "--plan-steps must be >= 1" in capsys.readouterr().err
+    sweep.main(ckpt + ["--targets", "0", "data_max", "--weights", "1", "3", "--episodes", "2",
+                       "--out", str(tmp_path / "sweep.json")])
+    rows = json.loads((tmp_path / "sweep.json").read_text())["rows"]
+    state = torch.load(out / "seed0" / "checkpoint.pt", weights_only=False)
+    assert [(r["target"], r["w"]) for r in rows] == [("0", 1.0), ("0", 3.0), ("data_max", 1.0), ("data_max", 3.0)]
+    assert rows[0]["y"] == 0 and rows[2]["y"] > 0
+    for r in rows:
+        assert len(r["returns"]) == 2 and len(r["successes"]) == 2  # per episode, for paired comparisons
+        assert r["success"] == pytest.approx(sum(r["successes"]) / 2)
+        assert abs(r["return_mean"] - sum(r["returns"]) / 2) < 1e-6
+    assert state["step"] == 4  # the sweep only reads the checkpoint
+
+
 def test_resume_continues_from_the_checkpoint_step(smoke, tmp_path, capsys):
     root, out, _ = smoke
     run = tmp_path / "run"

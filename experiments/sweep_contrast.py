@@ -1,0 +1,113 @@
+"""Does the behaviour follow the target? One ``(y, w)`` row of several seeds' target sweeps against another.
+
+    python experiments/sweep_contrast.py runs/sweep_s*.json --high data_max:1 --low 0:1 [--out contrast.md]
+
+Reads the ``--out`` JSON of ``experiments/target_sweep.py`` for each seed (one model a file) and,
+for two rows ``TARGET:W`` of each, the score and success rate planned for ``--high`` minus the
+same for ``--low``. Both rows of a sweep play the same episode starts (``evaluate(seed=0)``), so
+the difference is paired by episode within a seed and by seed across files; the interval is the
+95 % bootstrap over seeds of the per-seed differences (the same ``bootstrap_ci`` as the score
+tables). Within each seed it also counts the episodes that succeed under one plan only.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from torchrl_lpt.eval import bootstrap_ci
+
+
+def parse_row(spec: str) -> tuple[str, float]:
+    """``"data_max:3"`` -> ``("data_max", 3.0)``; the weight defaults to 1."""
+    target, _, w = spec.partition(":")
+    if not target:
+        raise ValueError(f"a row is TARGET[:W], got {spec!r}")
+    try:
+        return target, float(w) if w else 1.0
+    except ValueError:
+        raise ValueError(f"the weight of {spec!r} is not a number") from None
+
+
+def find_row(sweep: dict, target: str, w: float, path) -> dict:
+    rows = [r for r in sweep["rows"] if r["target"] == target and r["w"] == w]
+    if not rows:
+        have = ", ".join(f"{r['target']}:{r['w']:g}" for r in sweep["rows"])
+        raise ValueError(f"{path} has no row {target}:{w:g} (it has {have})")
+    return rows[0]
+
+
+def contrast(paths, high: tuple[str, float], low: tuple[str, float]) -> dict:
+    """Per seed and over seeds: score and success rate of the ``high`` row minus the ``low`` row."""
+    if not paths:
+        raise ValueError("give at least one sweep JSON")
+    per_file = []
+    for path in paths:
+        sweep = json.loads(Path(path).read_text())
+        hi, lo = find_row(sweep, *high, path), find_row(sweep, *low, path)
+        if len(hi["returns"]) != len(lo["returns"]):
+            raise ValueError(f"{path}: the two rows played {len(hi['returns'])} and {len(lo['returns'])} episodes")
+        row = {"file": str(path), "y_high": hi["y"], "y_low": lo["y"], "episodes": len(hi["returns"]),
+               "score_high": hi["score"], "score_low": lo["score"], "d_score": hi["score"] - lo["score"],
+               "pred_high": hi["plan_return_pred"], "pred_low": lo["plan_return_pred"]}
+        if hi.get("successes") is not None and lo.get("successes") is not None:
+            sh, sl = np.asarray(hi["successes"], bool), np.asarray(lo["successes"], bool)
+            row.update(success_high=float(sh.mean()), success_low=float(sl.mean()),
+                       d_success=float(sh.mean() - sl.mean()),
+                       only_high=int((sh & ~sl).sum()), only_low=int((sl & ~sh).sum()))
+        per_file.append(row)
+    out = {"high": high, "low": low, "per_seed": per_file}
+    for key in ("d_score", "d_success"):
+        vals = [r[key] for r in per_file if key in r]
+        if len(vals) == len(per_file):
+            out[key] = {"mean": float(np.mean(vals)), "ci95": bootstrap_ci(vals),
+                        "positive_seeds": int(sum(v > 0 for v in vals)), "n_seeds": len(vals)}
+    return out
+
+
+def to_markdown(res: dict) -> str:
+    (th, wh), (tl, wl) = res["high"], res["low"]
+    lines = [f"`{th}` (w = {wh:g}) minus `{tl}` (w = {wl:g}), same episode starts within a seed",
+             "", "| file | y high / low | r(U(z)) high / low | score high / low | success high / low | "
+             "episodes won by one plan only (high / low) |", "| --- | --- | --- | --- | --- | --- |"]
+    for r in res["per_seed"]:
+        succ = (f"{r['success_high']:.0%} / {r['success_low']:.0%}" if "d_success" in r else "-")
+        only = f"{r['only_high']} / {r['only_low']} of {r['episodes']}" if "only_high" in r else "-"
+        lines.append(f"| {Path(r['file']).name} | {r['y_high']:.3g} / {r['y_low']:.3g} | {r['pred_high']:.3g} / "
+                     f"{r['pred_low']:.3g} | {r['score_high']:.1f} / {r['score_low']:.1f} | {succ} | {only} |")
+    lines.append("")
+    for key, name, fmt in (("d_score", "score", "{:+.2f}"), ("d_success", "success rate", "{:+.1%}")):
+        if key in res:
+            d = res[key]
+            lo, hi = d["ci95"]
+            lines.append(f"- {name} difference: {fmt.format(d['mean'])} [{fmt.format(lo)}, {fmt.format(hi)}] "
+                         f"(95 % bootstrap over {d['n_seeds']} seeds), positive in {d['positive_seeds']} of "
+                         f"{d['n_seeds']}")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("sweeps", nargs="+", help="target_sweep.py --out JSON files, one a seed")
+    p.add_argument("--high", default="data_max:1", help="TARGET[:W] (default data_max:1)")
+    p.add_argument("--low", default="0:1", help="TARGET[:W] (default 0:1)")
+    p.add_argument("--out", default=None, help="also write the table here (markdown)")
+    args = p.parse_args(argv)
+    missing = [s for s in args.sweeps if not Path(s).is_file()]
+    if missing:
+        p.error(f"no such sweep file: {', '.join(missing)}")
+    try:
+        res = contrast(args.sweeps, parse_row(args.high), parse_row(args.low))
+    except ValueError as e:
+        p.error(str(e))
+    text = to_markdown(res)
+    print(text, end="")
+    if args.out:
+        Path(args.out).write_text(text)
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,57 @@
+"""experiments/sweep_contrast.py: the y-contrast of target sweeps, against differences worked out by hand."""
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+from _examples import ROOT
+
+from torchrl_lpt.eval import bootstrap_ci
+
+spec = importlib.util.spec_from_file_location("sweep_contrast", ROOT / "experiments" / "sweep_contrast.py")
+sweep_contrast = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(sweep_contrast)
+
+
+def write_sweep(path, rows):
+    path.write_text(json.dumps({"rows": [
+        {"target": t, "y": y, "w": w, "plan_return_pred": y / 2, "score": score, "returns": [score] * len(succ),
+         "success": float(np.mean(succ)), "successes": succ} for t, y, w, score, succ in rows]}))
+    return path
+
+
+def test_contrast_pairs_the_two_rows_of_each_seed(tmp_path, capsys):
+    a = write_sweep(tmp_path / "a.json", [("0", 0.0, 1.0, 2.0, [True, False, False, False]),
+                                          ("data_max", 52.0, 1.0, 5.0, [True, True, False, False]),
+                                          ("data_max", 52.0, 3.0, 9.0, [True, True, True, False])])
+    b = write_sweep(tmp_path / "b.json", [("0", 0.0, 1.0, 4.0, [False, True, True, False]),
+                                          ("data_max", 52.0, 1.0, 3.0, [True, False, True, False])])
+    res = sweep_contrast.main([str(a), str(b), "--out", str(tmp_path / "c.md")])
+    assert [r["d_score"] for r in res["per_seed"]] == [3.0, -1.0]
+    assert [r["d_success"] for r in res["per_seed"]] == [0.25, 0.0]
+    # a: episode 1 succeeds only under the high plan; b: episode 0 only high, episode 1 only low
+    assert [(r["only_high"], r["only_low"]) for r in res["per_seed"]] == [(1, 0), (1, 1)]
+    assert res["d_score"]["mean"] == 1.0 and res["d_score"]["positive_seeds"] == 1
+    assert res["d_score"]["ci95"] == pytest.approx(bootstrap_ci([3.0, -1.0]))
+    assert "score difference: +1.00" in (tmp_path / "c.md").read_text()
+    res = sweep_contrast.main([str(a), "--high", "data_max:3"])
+    assert res["per_seed"][0]["d_score"] == 7.0 and res["per_seed"][0]["d_success"] == 0.5
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("argv, expected", [
+    (["--high", "q0.9"], "has no row q0.9:1 (it has 0:1, data_max:1)"),
+    (["--high", "data_max:x"], "the weight of 'data_max:x' is not a number"),
+    (["--low", ":1"], "a row is TARGET[:W]"),
+])
+def test_bad_rows_are_named(tmp_path, capsys, argv, expected):
+    a = write_sweep(tmp_path / "a.json", [("0", 0.0, 1.0, 2.0, [True]), ("data_max", 52.0, 1.0, 5.0, [True])])
+    with pytest.raises(SystemExit):
+        sweep_contrast.main([str(a), *argv])
+    assert expected in capsys.readouterr().err
+
+
+def test_missing_file_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        sweep_contrast.main([str(tmp_path / "none.json")])
+    assert "no such sweep file" in capsys.readouterr().err
