@@ -269,7 +269,6 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
                              n_top=8, plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)
         return metrics | {f"diag/{k}": v for k, v in d.to_dict().items() if k != "n_traj"}
 
-    t0 = time.perf_counter()
     # Algorithm 1. TrainingRun builds the model, optimizer and replay buffer (with a chain per trajectory),
     # resumes a checkpoint, and around each step logs, evaluates (periodic_eval) and checkpoints; Ctrl-C
     # stops after a whole step, saved. Under torchrun each rank samples its shard and mle_step all-reduces.
@@ -284,7 +283,7 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         run.mle_step(loss_out, sample)  # MLE gradient step on alpha, beta, gamma at the sampled (detached) z0
         run.write_back_chains(sample, loss_out)  # persistent chains: where each trajectory's next visit starts
     result = run.finish()  # the last evaluation and checkpoint -> TrainResult (model, chains, history)
-    train_time = time.perf_counter() - t0
+    train_time = result.wall_time  # summed over the runs a resumed one continues
     if not main_rank:
         return None
     init = best_chain(result.chains(), dataset.returns)

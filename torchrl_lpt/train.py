@@ -100,7 +100,7 @@ class TrainResult:
     step: int
     history: list = field(default_factory=list)  # one dict per logged / evaluated step
     checkpoint: Path | None = None
-    wall_time: float = 0.0
+    wall_time: float = 0.0  # seconds of training, summed over resumed runs (TrainingRun.train_time)
 
     def chains(self) -> dict:
         return chain_columns(self.replay_buffer)
@@ -248,6 +248,7 @@ class TrainingRun:
         self.start, self.history = 0, []
         self._running, self._n_running, self._last_eval, self._done = {}, 0, None, 0
         self._metrics, self._interrupted, self._t0 = {}, False, None
+        self._time_before = 0.0  # training wall time of the runs this one resumes (checkpoint extra["train_time_s"])
         if resume and self.checkpoint is not None:
             self._resume()
         self._done = self.start
@@ -270,6 +271,7 @@ class TrainingRun:
         set_chain_columns(self.replay_buffer, state["chains"])  # every rank: all rows (it samples its own)
         self.start = start = int(state["step"])  # the LR schedule now spans `steps` (it may differ from the first run's)
         self.history = list(state.get("extra", {}).get("history", []))
+        self._time_before = float(state.get("extra", {}).get("train_time_s", 0.0))
         rng_ranks = state.get("extra", {}).get("rng_ranks")
         if ddp is None or (rng_ranks is not None and len(rng_ranks) == ddp.world_size):
             torch.set_rng_state(state["rng"] if ddp is None else rng_ranks[ddp.rank])
@@ -337,7 +339,7 @@ class TrainingRun:
         """Write the checkpoint at ``step`` (collective under data parallelism: rank 0 writes)."""
         if self.checkpoint is None:
             return
-        columns, extra = self.chains(), {"history": self.history}
+        columns, extra = self.chains(), {"history": self.history, "train_time_s": self.train_time()}
         if self.ddp is not None:  # collective: every rank takes part, rank 0 writes
             extra.update(rng_ranks=self.ddp.gather_rng(), world_size=self.ddp.world_size)
             if not self.main:
@@ -418,6 +420,10 @@ class TrainingRun:
             if self.main:
                 set_chain_columns(self.replay_buffer, columns)
         self.loss.eval().cpu()
-        wall = time.perf_counter() - self._t0 if self._t0 is not None else 0.0
         return TrainResult(loss=self.loss, replay_buffer=self.replay_buffer, cfg=self.cfg, spec=self.spec,
-                           step=total, history=self.history, checkpoint=self.checkpoint, wall_time=wall)
+                           step=total, history=self.history, checkpoint=self.checkpoint, wall_time=self.train_time())
+
+    def train_time(self) -> float:
+        """Seconds of training so far, summed over the runs this one resumes (from the first step of this
+        process's loop; a checkpoint carries the sum as ``extra["train_time_s"]``)."""
+        return self._time_before + (time.perf_counter() - self._t0 if self._t0 is not None else 0.0)

@@ -4,6 +4,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +84,7 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_matches_an_uninterrupted_run(tmp_p
     straight = train(ds, CFG, eval_fn=lambda step, loss, chains: {}, **kw)
 
     def ctrl_c_at_step_3(step, loss, chains):
+        time.sleep(0.05)  # training time that the checkpoint must carry over
         if step == 3:
             signal.raise_signal(signal.SIGINT)  # as a terminal's Ctrl-C: lands in the middle of the run
         return {}
@@ -91,8 +93,12 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_matches_an_uninterrupted_run(tmp_p
     with pytest.raises(KeyboardInterrupt, match=f"interrupted after step 3 of 6; checkpoint saved to {ckpt}"):
         train(ds, CFG, checkpoint=ckpt, eval_fn=ctrl_c_at_step_3, **kw)
     assert read_checkpoint(ckpt)["step"] == 3
+    time_before = read_checkpoint(ckpt)["extra"]["train_time_s"]
+    assert time_before >= 0.15  # three steps' evaluations of 0.05 s
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
     resumed = train(ds, CFG, checkpoint=ckpt, resume=True, eval_fn=lambda step, loss, chains: {}, **kw)
+    assert resumed.wall_time > time_before  # the training time is summed over the runs, not restarted
+    assert read_checkpoint(ckpt)["extra"]["train_time_s"] == pytest.approx(resumed.wall_time, abs=0.05)
     a, b = _params(straight.loss), _params(resumed.loss)
     assert a.keys() == b.keys()
     for k in a:
