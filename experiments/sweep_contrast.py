@@ -94,6 +94,7 @@ def main(argv=None):
     p.add_argument("--high", default="data_max:1", help="TARGET[:W] (default data_max:1)")
     p.add_argument("--low", default="0:1", help="TARGET[:W] (default 0:1)")
     p.add_argument("--out", default=None, help="also write the table here (markdown)")
+    p.add_argument("--plot", default=None, help="draw each seed's score and success under both rows (PNG)")
     args = p.parse_args(argv)
     missing = [s for s in args.sweeps if not Path(s).is_file()]
     if missing:
@@ -102,11 +103,29 @@ def main(argv=None):
         res = contrast(args.sweeps, parse_row(args.high), parse_row(args.low))
     except ValueError as e:
         p.error(str(e))
+    if args.plot:
+        from torchrl_lpt.plots import require_plots
+
+        require_plots()  # the [plots] extra's error now, before the files are read
     text = to_markdown(res)
     print(text, end="")
     if args.out:
         Path(args.out).write_text(text)
+    if args.plot:
+        plot(res, args.plot)
     return res
+
+
+def plot(res: dict, path) -> None:
+    from torchrl_lpt.plots import paired_seeds
+
+    (th, wh), (tl, wl) = res["high"], res["low"]
+    rows = res["per_seed"]
+    panels = {"normalised score": ([r["score_low"] for r in rows], [r["score_high"] for r in rows])}
+    if "d_success" in res:
+        panels["success rate"] = ([r["success_low"] for r in rows], [r["success_high"] for r in rows])
+    paired_seeds(panels, (f"y={rows[0]['y_low']:.3g}, w={wl:g}", f"y={rows[0]['y_high']:.3g}, w={wh:g}"), path,
+                 title=f"planned for {th} vs {tl}: one line a seed, {rows[0]['episodes']} episodes each, same starts")
 
 
 if __name__ == "__main__":

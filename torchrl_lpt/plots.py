@@ -14,7 +14,8 @@ import torch
 
 from ._extras import require
 
-__all__ = ["require_plots", "learning_curve", "maze_trajectories", "latent_tsne", "posterior_z0", "score_intervals"]
+__all__ = ["require_plots", "learning_curve", "maze_trajectories", "latent_tsne", "posterior_z0", "score_intervals",
+           "paired_seeds"]
 
 
 @functools.cache
@@ -167,4 +168,28 @@ def score_intervals(methods: Sequence[str], per_seed_scores: Sequence[Sequence[f
     ax.set_xlabel(xlabel)
     ax.set_title((title + "\n" if title else "") + "bar: mean over seeds; line: 95 % bootstrap CI; dots: seeds",
                  fontsize=9)
+    return _save(fig, path)
+
+
+def paired_seeds(panels: dict, labels: tuple[str, str], path, *, title: str = "", seed_names=None) -> Path:
+    """One panel per metric: each seed a line from its value under ``labels[0]`` to its value under
+    ``labels[1]`` (paired by seed), and the mean over seeds as a thick line.
+
+    ``panels``: ``{metric name: (values under labels[0], values under labels[1])}``, one value a seed.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.4), squeeze=False)
+    for ax, (name, (low, high)) in zip(axes[0], panels.items()):
+        low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+        if low.shape != high.shape:
+            raise ValueError(f"{name}: {len(low)} values under {labels[0]!r} but {len(high)} under {labels[1]!r}")
+        for i, (a, b) in enumerate(zip(low, high)):
+            ax.plot([0, 1], [a, b], "o-", color="#9ecae1", ms=4,
+                    label=None if seed_names is None else str(seed_names[i]))
+        ax.plot([0, 1], [low.mean(), high.mean()], "s-", color="#08519c", lw=2.5, label="mean")
+        ax.set_xticks([0, 1], labels)
+        ax.set_xlim(-0.3, 1.3)
+        ax.set_title(name, fontsize=10)
+    if title:
+        fig.suptitle(title, fontsize=9)
     return _save(fig, path)

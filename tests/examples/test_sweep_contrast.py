@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from _examples import ROOT
 
+from torchrl_lpt import plots
 from torchrl_lpt.eval import bootstrap_ci
 
 spec = importlib.util.spec_from_file_location("sweep_contrast", ROOT / "experiments" / "sweep_contrast.py")
@@ -20,7 +21,7 @@ def write_sweep(path, rows):
     return path
 
 
-def test_contrast_pairs_the_two_rows_of_each_seed(tmp_path, capsys):
+def test_contrast_pairs_the_two_rows_of_each_seed(tmp_path, capsys, monkeypatch):
     a = write_sweep(tmp_path / "a.json", [("0", 0.0, 1.0, 2.0, [True, False, False, False]),
                                           ("data_max", 52.0, 1.0, 5.0, [True, True, False, False]),
                                           ("data_max", 52.0, 3.0, 9.0, [True, True, True, False])])
@@ -34,6 +35,15 @@ def test_contrast_pairs_the_two_rows_of_each_seed(tmp_path, capsys):
     assert res["d_score"]["mean"] == 1.0 and res["d_score"]["positive_seeds"] == 1
     assert res["d_score"]["ci95"] == pytest.approx(bootstrap_ci([3.0, -1.0]))
     assert "score difference: +1.00" in (tmp_path / "c.md").read_text()
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig))
+    sweep_contrast.main([str(a), str(b), "--plot", str(tmp_path / "c.png")])
+    score_ax, success_ax = figures[0].axes
+    assert [ax.get_title() for ax in figures[0].axes] == ["normalised score", "success rate"]
+    seeds = [line.get_ydata().tolist() for line in success_ax.lines if line.get_marker() == "o"]
+    assert seeds == [[0.25, 0.5], [0.5, 0.5]]  # each seed: low row, then high row
+    means = [line.get_ydata().tolist() for line in score_ax.lines if line.get_marker() == "s"]
+    assert means == [[3.0, 4.0]]
     res = sweep_contrast.main([str(a), "--high", "data_max:3"])
     assert res["per_seed"][0]["d_score"] == 7.0 and res["per_seed"][0]["d_success"] == 0.5
     capsys.readouterr()
