@@ -321,7 +321,7 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         plots.learning_curve(result.history, seed_dir / "learning_curve.png", title=f"{dataset_id} seed {seed}")
     return {"scores": scores, "rollouts": rollouts, "result": result, "train_time": train_time,
             "baseline_time": baseline_time,
-            "diagnostics": diagnostics}
+            "diagnostics": diagnostics, "guidance_warning": warning}
 
 
 def baseline_runs(baseline_cfgs: dict, dataset, rewards: str):
@@ -394,11 +394,8 @@ def write_table(out: Path, dataset, dataset_id, cfg, target, per_seed: dict, met
               f"{np.mean([d.plan_gain_top for d in gains]):+.4f} nats/step (0 = the plan is ignored; another "
               f"top trajectory's posterior: {np.mean([d.posterior_gain_top_other for d in gains]):+.4f}, "
               f"their own: {np.mean([d.posterior_gain_top for d in gains]):+.4f}; torchrl_lpt.diagnostics)"]
-    return_std = float(dataset.returns.float().std())
-    for seed, v in per_seed.items():
-        warning = unstable_guidance(v["diagnostics"]["LPT"], v["diagnostics"]["LPT-EI"], return_std)
-        if warning:
-            lines += ["", f"**Warning (seed {seed}, LPT-EI):** {warning}"]
+    lines += [f"\n**Warning (seed {seed}, LPT-EI):** {v['guidance_warning']}"
+              for seed, v in per_seed.items() if v.get("guidance_warning")]
     table = "\n".join(lines)
     (out / "results.md").write_text(table + "\n")
     payload = {"dataset": dataset_id, "score_label": label, "target_return": target, "config": cfg.to_dict(),

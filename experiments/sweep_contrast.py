@@ -99,14 +99,14 @@ def main(argv=None):
     missing = [s for s in args.sweeps if not Path(s).is_file()]
     if missing:
         p.error(f"no such sweep file: {', '.join(missing)}")
-    try:
-        res = contrast(args.sweeps, parse_row(args.high), parse_row(args.low))
-    except ValueError as e:
-        p.error(str(e))
     if args.plot:
         from torchrl_lpt.plots import require_plots
 
         require_plots()  # the [plots] extra's error now, before the files are read
+    try:
+        res = contrast(args.sweeps, parse_row(args.high), parse_row(args.low))
+    except ValueError as e:
+        p.error(str(e))
     text = to_markdown(res)
     print(text, end="")
     if args.out:

@@ -171,7 +171,7 @@ def score_intervals(methods: Sequence[str], per_seed_scores: Sequence[Sequence[f
     return _save(fig, path)
 
 
-def paired_seeds(panels: dict, labels: tuple[str, str], path, *, title: str = "", seed_names=None) -> Path:
+def paired_seeds(panels: dict, labels: tuple[str, str], path, *, title: str = "") -> Path:
     """One panel per metric: each seed a line from its value under ``labels[0]`` to its value under
     ``labels[1]`` (paired by seed), and the mean over seeds as a thick line.
 
@@ -183,10 +183,9 @@ def paired_seeds(panels: dict, labels: tuple[str, str], path, *, title: str = ""
         low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
         if low.shape != high.shape:
             raise ValueError(f"{name}: {len(low)} values under {labels[0]!r} but {len(high)} under {labels[1]!r}")
-        for i, (a, b) in enumerate(zip(low, high)):
-            ax.plot([0, 1], [a, b], "o-", color="#9ecae1", ms=4,
-                    label=None if seed_names is None else str(seed_names[i]))
-        ax.plot([0, 1], [low.mean(), high.mean()], "s-", color="#08519c", lw=2.5, label="mean")
+        for a, b in zip(low, high):
+            ax.plot([0, 1], [a, b], "o-", color="#9ecae1", ms=4)
+        ax.plot([0, 1], [low.mean(), high.mean()], "s-", color="#08519c", lw=2.5)
         ax.set_xticks([0, 1], labels)
         ax.set_xlim(-0.3, 1.3)
         ax.set_title(name, fontsize=10)

@@ -71,6 +71,9 @@ def test_smoke_run_writes_table_checkpoint_and_plots(smoke):
         assert (out / png).stat().st_size > 1000, png
     assert list((out / "seed0").rglob("*.csv"))  # CSVLogger scalars
     assert "Plan information gain" in table
+    warning = result["per_seed"][0]["guidance_warning"]  # the one printed after training is the table's
+    assert (warning is None) == ("**Warning (seed 0, LPT-EI):**" not in table)
+    assert warning is None or warning in table
     diag = payload["per_seed"]["0"]["diagnostics"]["LPT"]
     assert diag["n_traj"] >= 2 and all(v == v for v in diag.values())  # held-out trajectories, no NaN
 
