@@ -4,7 +4,8 @@
 
 Reads the ``--out`` JSON of ``experiments/target_sweep.py`` for each seed (one model a file) and,
 for two rows ``TARGET:W`` of each, the score and success rate planned for ``--high`` minus the
-same for ``--low``. Both rows of a sweep play the same episode starts (``evaluate(seed=0)``), so
+same for ``--low``. Sweeps of the DT baseline (``target_sweep.py --policy dt``) have no weight:
+their rows are found by ``TARGET`` alone, and all files must come from the same policy. Both rows of a sweep play the same episode starts (``evaluate(seed=0)``), so
 the difference is paired by episode within a seed and by seed across files; the interval is the
 95 % bootstrap over seeds of the per-seed differences (the same ``bootstrap_ci`` as the score
 tables). Within each seed it also counts the episodes that succeed under one plan only.
@@ -32,9 +33,10 @@ def parse_row(spec: str) -> tuple[str, float]:
 
 
 def find_row(sweep: dict, target: str, w: float, path) -> dict:
-    rows = [r for r in sweep["rows"] if r["target"] == target and r["w"] == w]
+    """The row planned for ``target`` with weight ``w`` (a DT sweep's rows have ``w`` None: any ``w`` matches)."""
+    rows = [r for r in sweep["rows"] if r["target"] == target and (r["w"] is None or r["w"] == w)]
     if not rows:
-        have = ", ".join(f"{r['target']}:{r['w']:g}" for r in sweep["rows"])
+        have = ", ".join(r["target"] if r["w"] is None else f"{r['target']}:{r['w']:g}" for r in sweep["rows"])
         raise ValueError(f"{path} has no row {target}:{w:g} (it has {have})")
     return rows[0]
 
@@ -43,9 +45,12 @@ def contrast(paths, high: tuple[str, float], low: tuple[str, float]) -> dict:
     """Per seed and over seeds: score and success rate of the ``high`` row minus the ``low`` row."""
     if not paths:
         raise ValueError("give at least one sweep JSON")
-    per_file = []
+    per_file, policies = [], set()
     for path in paths:
         sweep = json.loads(Path(path).read_text())
+        policies.add(sweep.get("policy", "lpt"))
+        if len(policies) > 1:
+            raise ValueError(f"the sweeps mix policies {sorted(policies)} ({path}); contrast one policy at a time")
         hi, lo = find_row(sweep, *high, path), find_row(sweep, *low, path)
         if len(hi["returns"]) != len(lo["returns"]):
             raise ValueError(f"{path}: the two rows played {len(hi['returns'])} and {len(lo['returns'])} episodes")
@@ -58,7 +63,7 @@ def contrast(paths, high: tuple[str, float], low: tuple[str, float]) -> dict:
                        d_success=float(sh.mean() - sl.mean()),
                        only_high=int((sh & ~sl).sum()), only_low=int((sl & ~sh).sum()))
         per_file.append(row)
-    out = {"high": high, "low": low, "per_seed": per_file}
+    out = {"policy": policies.pop(), "high": high, "low": low, "per_seed": per_file}
     for key in ("d_score", "d_success"):
         vals = [r[key] for r in per_file if key in r]
         if len(vals) == len(per_file):
@@ -69,14 +74,19 @@ def contrast(paths, high: tuple[str, float], low: tuple[str, float]) -> dict:
 
 def to_markdown(res: dict) -> str:
     (th, wh), (tl, wl) = res["high"], res["low"]
-    lines = [f"`{th}` (w = {wh:g}) minus `{tl}` (w = {wl:g}), same episode starts within a seed",
+    if res.get("policy") == "dt":
+        head = f"DT baseline, token `{th}` minus `{tl}`"
+    else:
+        head = f"`{th}` (w = {wh:g}) minus `{tl}` (w = {wl:g})"
+    lines = [f"{head}, same episode starts within a seed",
              "", "| file | y high / low | r(U(z)) high / low | score high / low | success high / low | "
              "episodes won by one plan only (high / low) |", "| --- | --- | --- | --- | --- | --- |"]
     for r in res["per_seed"]:
         succ = (f"{r['success_high']:.0%} / {r['success_low']:.0%}" if "d_success" in r else "-")
         only = f"{r['only_high']} / {r['only_low']} of {r['episodes']}" if "only_high" in r else "-"
-        lines.append(f"| {Path(r['file']).name} | {r['y_high']:.3g} / {r['y_low']:.3g} | {r['pred_high']:.3g} / "
-                     f"{r['pred_low']:.3g} | {r['score_high']:.1f} / {r['score_low']:.1f} | {succ} | {only} |")
+        pred = "-" if r["pred_high"] is None else f"{r['pred_high']:.3g} / {r['pred_low']:.3g}"
+        lines.append(f"| {Path(r['file']).name} | {r['y_high']:.3g} / {r['y_low']:.3g} | {pred} | "
+                     f"{r['score_high']:.1f} / {r['score_low']:.1f} | {succ} | {only} |")
     lines.append("")
     for key, name, fmt in (("d_score", "score", "{:+.2f}"), ("d_success", "success rate", "{:+.1%}")):
         if key in res:
@@ -121,11 +131,14 @@ def plot(res: dict, path) -> None:
 
     (th, wh), (tl, wl) = res["high"], res["low"]
     rows = res["per_seed"]
+    dt = res.get("policy") == "dt"
     panels = {"normalised score": ([r["score_low"] for r in rows], [r["score_high"] for r in rows])}
     if "d_success" in res:
         panels["success rate"] = ([r["success_low"] for r in rows], [r["success_high"] for r in rows])
-    paired_seeds(panels, (f"y={rows[0]['y_low']:.3g}, w={wl:g}", f"y={rows[0]['y_high']:.3g}, w={wh:g}"), path,
-                 title=f"planned for {th} vs {tl}: one line a seed, {rows[0]['episodes']} episodes each, same starts")
+    labels = tuple(f"y={rows[0][k]:.3g}" + ("" if dt else f", w={w:g}") for k, w in (("y_low", wl), ("y_high", wh)))
+    what = "DT's token at" if dt else "planned for"
+    paired_seeds(panels, labels, path,
+                 title=f"{what} {th} vs {tl}: one line a seed, {rows[0]['episodes']} episodes each, same starts")
 
 
 if __name__ == "__main__":

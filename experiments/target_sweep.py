@@ -1,11 +1,17 @@
 """How the plan and the score move with the target return y and the guidance weight w.
 
     python experiments/target_sweep.py RUN/seed0/checkpoint.pt [--root DIR] [--targets 0 q0.9 data_max ref_max env_target]
+    python experiments/target_sweep.py RUN/seed0/checkpoint.pt --policy dt [--dt-file RUN/seed0/dt.pt] [--targets ...]
 
 For one trained model (a checkpoint of ``examples/lpt_d4rl.py``) and each ``(y, w)``: the
 plans' predicted return ``r(U(z))`` and ``||z0||`` (64 plans, against the training
 posteriors' norm, from the stored chains), and the normalised score of the actor.
 ``qF`` is the F-quantile of the training returns.
+
+``--policy dt`` plays the run's saved DT baseline (``dt.pt`` beside the checkpoint, written by
+``--baseline dt``) with its return token set to each ``y`` instead: the same targets, env and
+episode starts, so ``experiments/sweep_contrast.py`` can ask of DT what it asks of LPT
+(does the behaviour follow y?). DT has no guidance weight (rows carry ``w: null``).
 """
 from __future__ import annotations
 
@@ -17,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_lpt.baselines.dt import load_dt
 from torchrl_lpt.checkpoint import load_checkpoint
 from torchrl_lpt.data import TrajectoryDataset
 from torchrl_lpt.eval import evaluate
@@ -36,7 +43,10 @@ def main(argv=None):
     p.add_argument("checkpoint")
     p.add_argument("--root", default=None, help="Minari root (default $MINARI_DATASETS_PATH or ~/.minari/datasets)")
     p.add_argument("--targets", nargs="+", default=["0", "q0.9", "data_max", "ref_max", "env_target"])
-    p.add_argument("--weights", type=float, nargs="+", default=[1.0, 3.0])
+    p.add_argument("--weights", type=float, nargs="+", default=None, help="LPT's guidance weights (default 1 3)")
+    p.add_argument("--policy", choices=["lpt", "dt"], default="lpt",
+                   help="lpt: the checkpoint's actor; dt: the run's saved DT baseline with its token at y")
+    p.add_argument("--dt-file", default=None, help="--policy dt: the DT file (default dt.pt beside the checkpoint)")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--plan-init", choices=["chain", "noise"], default=None, help="default: the run's config")
     p.add_argument("--plan-step-size", type=float, default=None, help="planning Langevin step (default: the run's)")
@@ -47,6 +57,26 @@ def main(argv=None):
         p.error(f"--plan-step-size must be > 0, got {args.plan_step_size}")
     if args.plan_steps is not None and args.plan_steps < 1:
         p.error(f"--plan-steps must be >= 1, got {args.plan_steps}")
+    if args.episodes < 1:
+        p.error(f"--episodes must be >= 1, got {args.episodes}")
+    if not Path(args.checkpoint).is_file():
+        p.error(f"no such checkpoint: {args.checkpoint}")
+    dt = None
+    if args.policy == "dt":
+        if args.weights is not None:
+            p.error("--weights are LPT's guidance weights; --policy dt has none")
+        dt_file = Path(args.dt_file) if args.dt_file else Path(args.checkpoint).parent / "dt.pt"
+        try:
+            dt = load_dt(dt_file)
+        except (FileNotFoundError, ValueError) as e:
+            p.error(f"{e} (train one with examples/lpt_d4rl.py --baseline dt, or pass --dt-file)")
+        planning = [f for f, v in (("--plan-init", args.plan_init), ("--plan-step-size", args.plan_step_size),
+                                    ("--plan-steps", args.plan_steps)) if v is not None]
+        if planning:
+            p.error(f"{', '.join(planning)} set how LPT plans; --policy dt plans nothing")
+    elif args.dt_file:
+        p.error("--dt-file needs --policy dt")
+    weights = [None] if dt is not None else (args.weights or [1.0, 3.0])
     torch.set_num_threads(1)
     loss, cfg, state = load_checkpoint(args.checkpoint)
     loss.eval()
@@ -59,32 +89,41 @@ def main(argv=None):
     post_norm = float(state["chains"]["z0_chain"][state["chains"]["z0_chain_valid"]].flatten(1).norm(dim=1).mean())
     make_env, _ = example_env_factory()(train, state["spec"]["source"], args.root)
     rows = []
-    print(f"training posteriors ||z0|| {post_norm:.2f}; data returns max {float(train.returns.max()):g}; planning: "
-          f"{cfg.plan_langevin_steps} Langevin steps of {cfg.plan_step_size:g}")
+    if dt is not None:
+        print(f"DT baseline ({dt.cfg.conditioning} conditioning, {dt.cfg.train_steps} steps) with its token at each y; "
+              f"data returns max {float(train.returns.max()):g}")
+    else:
+        print(f"training posteriors ||z0|| {post_norm:.2f}; data returns max {float(train.returns.max()):g}; planning: "
+              f"{cfg.plan_langevin_steps} Langevin steps of {cfg.plan_step_size:g}")
     print("| y | w | r(U(z)) | ||z0|| | score | return | success |\n| --- | --- | --- | --- | --- | --- | --- |")
     for t in args.targets:
         y = float(torch.quantile(train.returns.float(), float(t[1:]))) if t.startswith("q") else resolve_target(
             t, cfg, {"return_max": float(train.returns.max())}, train.ref_scores)
-        for w in args.weights:
-            actor = make_actor(loss, cfg, target_return=y, guidance_weight=w, init_chain=init, plan_init=args.plan_init)
-            torch.manual_seed(0)
-            z0, z = actor.plan(64)
-            with torch.no_grad():
-                pred = float(loss.predict_return(z).mean())  # r(U(z)), data units
+        for w in weights:
+            if dt is not None:  # the DT baseline's token at y: nothing is planned
+                actor, pred, z0_norm = dt.policy(y), None, None
+            else:
+                actor = make_actor(loss, cfg, target_return=y, guidance_weight=w, init_chain=init,
+                                   plan_init=args.plan_init)
+                torch.manual_seed(0)
+                z0, z = actor.plan(64)
+                with torch.no_grad():
+                    pred = float(loss.predict_return(z).mean())  # r(U(z)), data units
+                z0_norm = float(z0.flatten(1).norm(dim=1).mean())
             r = evaluate(actor, make_env, episodes=args.episodes, n_envs=args.episodes, seed=0,
                          ref_scores=train.ref_scores, max_steps=cfg.max_episode_steps, parallel=False)
             row = {"target": t, "y": y, "w": w, "plan_return_pred": pred,
-                   "plan_z0_norm": float(z0.flatten(1).norm(dim=1).mean()), "score": r.score,
+                   "plan_z0_norm": z0_norm, "score": r.score,
                    "return_mean": float(r.returns.mean()), "returns": r.returns.tolist(),
                    "success": None if r.success is None else float(r.success.mean()),
                    "successes": None if r.success is None else r.success.astype(bool).tolist()}
             rows.append(row)
             success = "-" if row["success"] is None else f"{row['success']:.0%}"
-            print(f"| {t} ({y:.3g}) | {w:g} | {pred:.3g} | {row['plan_z0_norm']:.2f} | {r.score:.1f} | "
-                  f"{row['return_mean']:.1f} | {success} |", flush=True)
+            plan = "- | - | -" if dt is not None else f"{w:g} | {pred:.3g} | {z0_norm:.2f}"
+            print(f"| {t} ({y:.3g}) | {plan} | {r.score:.1f} | {row['return_mean']:.1f} | {success} |", flush=True)
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"posterior_z0_norm": post_norm, "plan_step_size": cfg.plan_step_size,
+            json.dump({"policy": args.policy, "posterior_z0_norm": post_norm, "plan_step_size": cfg.plan_step_size,
                        "plan_langevin_steps": cfg.plan_langevin_steps, "rows": rows}, f, indent=2)
 
 

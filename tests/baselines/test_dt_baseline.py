@@ -289,3 +289,55 @@ def test_rtg_dt_acts_high_for_a_high_target_low_for_a_low_one_and_counts_down_in
     # under delayed rewards the agent is told nothing before the end: the token stays at the target
     assert res.policy(5.0).decrement
     assert not train_dt(ds.delayed_rewards(), cfg, steps=1, progress=False).policy(5.0).decrement
+
+
+# ------------------------------------------------------------------ saved DT baselines
+@needs_transformers
+def test_a_saved_dt_loads_back_and_acts_as_the_trained_one(tmp_path):
+    # a final-return DT that acts +HIGH for target 5 and -HIGH for 0 (the two-mode task), saved and loaded:
+    # the loaded policy must play the same episodes, with the data's normalisation (not the placeholders)
+    from functools import partial
+
+    from _two_mode import HIGH, TwoModeEnv, two_mode_dataset
+    from torchrl_lpt.baselines.dt import load_dt, train_dt
+    from torchrl_lpt.eval import evaluate
+
+    ds = two_mode_dataset(n_traj=40, horizon=5)
+    cfg = DTConfig(hidden=16, n_layers=1, n_heads=2, context_length=3, lr=3e-3, batch_size=32, dropout=0.0)
+    res = train_dt(ds, cfg, steps=150, seed=0, progress=False)
+    torch.save(res.state_dict(), tmp_path / "dt.pt")
+    loaded = load_dt(tmp_path / "dt.pt")
+    assert loaded.cfg == res.cfg and loaded.history == res.history and loaded.wall_time == res.wall_time
+    assert not loaded.actor.training
+    buffers = dict(loaded.actor.named_buffers())
+    assert float(buffers["module.0.module.return_scale"]) == ds.return_scale == 5.0
+    torch.testing.assert_close(buffers["module.0.module.obs_loc"], torch.as_tensor(ds.obs_loc, dtype=torch.float32))
+    eval_kw = dict(episodes=2, n_envs=2, parallel=False, max_steps=5, success_from=None, keep_rollouts=True)
+    for target, sign in ((5.0, 1.0), (0.0, -1.0)):
+        a = evaluate(res.policy(target), partial(TwoModeEnv, horizon=5), **eval_kw)
+        b = evaluate(loaded.policy(target), partial(TwoModeEnv, horizon=5), **eval_kw)
+        torch.testing.assert_close(b.rollouts[0]["action"], a.rollouts[0]["action"])
+        assert b.returns.tolist() == a.returns.tolist()
+        assert ((b.rollouts[0]["action"] * sign - HIGH).abs() < 0.2).all(), target  # it learned both modes
+
+
+@needs_transformers
+def test_loading_refuses_what_is_not_a_dt_baseline(tmp_path):
+    from _two_mode import two_mode_dataset
+    from torchrl_lpt.baselines.dt import load_dt, train_dt
+
+    with pytest.raises(FileNotFoundError, match="no DT baseline file .*none.pt"):
+        load_dt(tmp_path / "none.pt")
+    torch.save({"net": {}, "config": {}, "obs_dim": 2}, tmp_path / "bc.pt")  # a BC file's keys
+    with pytest.raises(ValueError, match=r"bc.pt is not a DT baseline's state: missing \['actor', 'action_dim'\]"):
+        load_dt(tmp_path / "bc.pt")
+    with pytest.raises(ValueError, match="expected a DTResult.state_dict"):
+        load_dt([1, 2])
+    state = train_dt(two_mode_dataset(), DTConfig(hidden=16, n_layers=1, n_heads=2, context_length=3), steps=1,
+                     progress=False).state_dict()
+    with pytest.raises(ValueError, match="do not fit the saved config"):
+        load_dt(state | {"config": state["config"] | {"hidden": 32}})
+    with pytest.raises(KeyError, match="unknown DTConfig field"):
+        load_dt(state | {"config": state["config"] | {"hiden": 32}})
+    old = {k: v for k, v in state.items() if k not in ("history", "wall_time")}  # files saved before they were
+    assert load_dt(old).history == [] and np.isnan(load_dt(old).wall_time)

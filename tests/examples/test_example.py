@@ -128,6 +128,35 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
     assert state["step"] == 4  # the sweep only reads the checkpoint
 
 
+@pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the DT baseline needs transformers")
+def test_target_sweep_plays_the_saved_dt_with_its_token_at_each_target(smoke, tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location("target_sweep", ROOT / "experiments" / "target_sweep.py")
+    sweep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweep)
+    root, out, _ = smoke
+    ckpt = [str(out / "seed0" / "checkpoint.pt"), "--root", str(root)]
+    for extra, expected in ((["--weights", "1"], "--policy dt has none"),
+                            (["--plan-steps", "3"], "--plan-steps set how LPT plans"),
+                            (["--dt-file", str(tmp_path / "x.pt")], "no DT baseline file")):
+        with pytest.raises(SystemExit):
+            sweep.main(ckpt + ["--policy", "dt", *extra])
+        assert expected in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        sweep.main(ckpt + ["--dt-file", str(out / "seed0" / "dt.pt")])
+    assert "--dt-file needs --policy dt" in capsys.readouterr().err
+    sweep.main(ckpt + ["--policy", "dt", "--targets", "0", "data_max", "--episodes", "2",
+                       "--out", str(tmp_path / "dt.json")])
+    saved = json.loads((tmp_path / "dt.json").read_text())
+    assert saved["policy"] == "dt"
+    assert [(r["target"], r["w"], r["plan_return_pred"]) for r in saved["rows"]] == [("0", None, None),
+                                                                                    ("data_max", None, None)]
+    # data_max is the example's default target: the DT of the table played the same token
+    assert saved["rows"][0]["y"] == 0
+    assert saved["rows"][1]["y"] == json.loads((out / "results.json").read_text())["target_return"]
+    for r in saved["rows"]:
+        assert len(r["returns"]) == 2 and len(r["successes"]) == 2
+
+
 def test_resume_continues_from_the_checkpoint_step(smoke, tmp_path, capsys):
     root, out, _ = smoke
     run = tmp_path / "run"

@@ -14,10 +14,13 @@ sweep_contrast = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(sweep_contrast)
 
 
-def write_sweep(path, rows):
-    path.write_text(json.dumps({"rows": [
-        {"target": t, "y": y, "w": w, "plan_return_pred": y / 2, "score": score, "returns": [score] * len(succ),
-         "success": float(np.mean(succ)), "successes": succ} for t, y, w, score, succ in rows]}))
+def write_sweep(path, rows, policy=None):
+    """A target_sweep.py JSON; ``policy="dt"``: a DT sweep's (no weight, nothing planned)."""
+    dt = policy == "dt"
+    path.write_text(json.dumps({**({"policy": policy} if policy else {}), "rows": [
+        {"target": t, "y": y, "w": None if dt else w, "plan_return_pred": None if dt else y / 2, "score": score,
+         "returns": [score] * len(succ), "success": float(np.mean(succ)), "successes": succ}
+        for t, y, w, score, succ in rows]}))
     return path
 
 
@@ -65,3 +68,28 @@ def test_missing_file_is_refused(tmp_path, capsys):
     with pytest.raises(SystemExit):
         sweep_contrast.main([str(tmp_path / "none.json")])
     assert "no such sweep file" in capsys.readouterr().err
+
+
+def test_dt_sweeps_are_contrasted_by_target_alone_and_not_mixed_with_lpt(tmp_path, capsys, monkeypatch):
+    a = write_sweep(tmp_path / "a.json", [("0", 0.0, None, 10.0, [False, True, False, False]),
+                                          ("data_max", 52.0, None, 19.0, [True, True, True, False])], policy="dt")
+    b = write_sweep(tmp_path / "b.json", [("0", 0.0, None, 6.0, [True, False]),
+                                          ("data_max", 52.0, None, 5.0, [False, True])], policy="dt")
+    res = sweep_contrast.main([str(a), str(b), "--out", str(tmp_path / "c.md")])
+    assert res["policy"] == "dt"
+    assert [r["d_score"] for r in res["per_seed"]] == [9.0, -1.0]
+    assert [r["d_success"] for r in res["per_seed"]] == [0.5, 0.0]
+    assert [(r["only_high"], r["only_low"]) for r in res["per_seed"]] == [(2, 0), (1, 1)]
+    text = (tmp_path / "c.md").read_text()
+    assert text.startswith("DT baseline, token `data_max` minus `0`") and "| a.json | 52 / 0 | - |" in text
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig))
+    sweep_contrast.main([str(a), str(b), "--plot", str(tmp_path / "c.png")])
+    assert figures[0].axes[0].get_xticklabels()[0].get_text() == "y=0"  # no weight in a DT label
+    lpt = write_sweep(tmp_path / "lpt.json", [("0", 0.0, 1.0, 2.0, [True]), ("data_max", 52.0, 1.0, 5.0, [True])])
+    with pytest.raises(SystemExit):
+        sweep_contrast.main([str(a), str(lpt)])
+    assert "the sweeps mix policies ['dt', 'lpt']" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        sweep_contrast.main([str(a), "--high", "q0.9"])
+    assert "has no row q0.9:1 (it has 0, data_max)" in capsys.readouterr().err

@@ -54,7 +54,7 @@ from ..rolling import RollingWindow, discrete_action, window_timesteps, with_new
 from ._common import check_steps, config_from, run_steps
 
 __all__ = ["DTConfig", "dt_config", "DTNet", "make_dt_actor", "sample_windows", "discrete_dt_loss", "DTPolicy", "DTResult",
-           "train_dt"]
+           "train_dt", "load_dt"]
 
 
 @dataclass
@@ -311,8 +311,57 @@ class DTResult:
                         sample=sample, decrement=decrement).eval()
 
     def state_dict(self) -> dict:
+        """Everything :func:`load_dt` needs to act again: weights (normalisation buffers included), config,
+        sizes, and the training history and wall time."""
         return {"actor": self.actor.state_dict(), "config": asdict(self.cfg), "obs_dim": self.obs_dim,
-                "action_dim": self.action_dim, "discrete": self.discrete, "reward_mode": self.reward_mode}
+                "action_dim": self.action_dim, "discrete": self.discrete, "reward_mode": self.reward_mode,
+                "history": list(self.history), "wall_time": float(self.wall_time)}
+
+
+_STATE_KEYS = ("actor", "config", "obs_dim", "action_dim")
+
+
+def load_dt(source) -> DTResult:
+    """A saved DT baseline back as a :class:`DTResult` (in eval mode), ready for ``.policy(target)``.
+
+    ``source``: a :meth:`DTResult.state_dict` or the path of a file holding one (``torch.save``;
+    e.g. ``seed0/dt.pt`` of ``examples/lpt_d4rl.py --baseline dt``). The observation
+    normalisation and the return scale are buffers of the saved weights, so no dataset is needed.
+    Files written before ``history`` / ``wall_time`` were saved load with ``[]`` / NaN.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: the state is not a DT baseline's (e.g. a BC file, or an LPT checkpoint), or
+            its weights do not fit its own config.
+    """
+    from pathlib import Path
+
+    where = "state"
+    if isinstance(source, (str, Path)):
+        where = str(source)
+        if not Path(source).is_file():
+            raise FileNotFoundError(f"no DT baseline file {where}")
+        source = torch.load(source, map_location="cpu", weights_only=False)
+    if not isinstance(source, dict):
+        raise ValueError(f"{where}: expected a DTResult.state_dict() (a dict), got {type(source).__name__}")
+    missing = [k for k in _STATE_KEYS if k not in source]
+    if missing:
+        raise ValueError(f"{where} is not a DT baseline's state: missing {missing} (it has {sorted(source)}); "
+                         "DT files are written by DTResult.state_dict()")
+    cfg = dt_config(source["config"])
+    obs_dim, action_dim = int(source["obs_dim"]), int(source["action_dim"])
+    discrete = bool(source.get("discrete", False))
+    # the buffers (obs_loc / obs_scale / return_scale) are placeholders here: the saved weights overwrite them
+    net = DTNet(obs_dim, action_dim, cfg, obs_loc=torch.zeros(obs_dim), obs_scale=torch.ones(obs_dim), return_scale=1.0)
+    actor = make_dt_actor(net, cfg.action_bound, discrete=discrete)
+    try:
+        actor.load_state_dict(source["actor"])
+    except RuntimeError as e:
+        raise ValueError(f"{where}: the saved DT weights do not fit the saved config ({e})") from None
+    actor.eval()
+    return DTResult(actor=actor, cfg=cfg, obs_dim=obs_dim, action_dim=action_dim,
+                    history=list(source.get("history", [])), wall_time=float(source.get("wall_time", float("nan"))),
+                    discrete=discrete, reward_mode=source.get("reward_mode", "dense"))
 
 
 def train_dt(dataset, cfg: DTConfig | None = None, *, steps: int | None = None, seed: int = 0, logger=None,
