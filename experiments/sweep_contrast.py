@@ -1,11 +1,17 @@
 """Does the behaviour follow the target? One ``(y, w)`` row of several seeds' target sweeps against another.
 
     python experiments/sweep_contrast.py runs/sweep_s*.json --high data_max:1 --low 0:1 [--out contrast.md]
+    python experiments/sweep_contrast.py runs/sweep_s*.json --minus runs/dt_sweep_s*.json   # LPT's effect - DT's
 
 Reads the ``--out`` JSON of ``experiments/target_sweep.py`` for each seed (one model a file) and,
 for two rows ``TARGET:W`` of each, the score and success rate planned for ``--high`` minus the
 same for ``--low``. Sweeps of the DT baseline (``target_sweep.py --policy dt``) have no weight:
-their rows are found by ``TARGET`` alone, and all files must come from the same policy. Both rows of a sweep play the same episode starts (``evaluate(seed=0)``), so
+their rows are found by ``TARGET`` alone, and all files must come from the same policy.
+
+``--minus OTHER...`` contrasts a second group of sweeps the same way (e.g. the same seeds' DT
+baselines, on the same starts) and reports the difference of the two effects, paired by seed
+in the order the files are given: does the behaviour of one method follow ``y`` more than the
+other's? Both rows of a sweep play the same episode starts (``evaluate(seed=0)``), so
 the difference is paired by episode within a seed and by seed across files; the interval is the
 95 % bootstrap over seeds of the per-seed differences (the same ``bootstrap_ci`` as the score
 tables). Within each seed it also counts the episodes that succeed under one plan only.
@@ -72,6 +78,39 @@ def contrast(paths, high: tuple[str, float], low: tuple[str, float]) -> dict:
     return out
 
 
+def difference(a: dict, b: dict) -> dict:
+    """Seed by seed (files in order), ``a``'s effect minus ``b``'s, for the score and the success rate."""
+    if len(a["per_seed"]) != len(b["per_seed"]):
+        raise ValueError(f"--minus needs as many sweeps as the first group: {len(a['per_seed'])} against "
+                         f"{len(b['per_seed'])}")
+    out = {"pairs": [(x["file"], y["file"]) for x, y in zip(a["per_seed"], b["per_seed"])]}
+    for x, y in zip(a["per_seed"], b["per_seed"]):
+        if x["episodes"] != y["episodes"]:
+            raise ValueError(f"{x['file']} played {x['episodes']} episodes a row, {y['file']} {y['episodes']}: "
+                             "pair sweeps of the same starts")
+    for key in ("d_score", "d_success"):
+        if key in a and key in b:
+            vals = [x[key] - y[key] for x, y in zip(a["per_seed"], b["per_seed"])]
+            out[key] = {"per_seed": vals, "mean": float(np.mean(vals)), "ci95": bootstrap_ci(vals),
+                        "positive_seeds": int(sum(v > 0 for v in vals)), "n_seeds": len(vals)}
+    return out
+
+
+def difference_markdown(diff: dict, a: dict, b: dict) -> str:
+    name = {"lpt": "LPT", "dt": "DT"}
+    lines = [f"\nEffect of the first group ({name.get(a['policy'], a['policy'])}) minus the second's "
+             f"({name.get(b['policy'], b['policy'])}), paired by seed:", ""]
+    for key, label, fmt in (("d_score", "score", "{:+.2f}"), ("d_success", "success rate", "{:+.1%}")):
+        if key in diff:
+            d = diff[key]
+            lo, hi = d["ci95"]
+            per = ", ".join(fmt.format(v) for v in d["per_seed"])
+            lines.append(f"- {label}: {fmt.format(d['mean'])} [{fmt.format(lo)}, {fmt.format(hi)}] (95 % bootstrap "
+                         f"over {d['n_seeds']} seeds; per seed {per}), positive in {d['positive_seeds']} of "
+                         f"{d['n_seeds']}")
+    return "\n".join(lines) + "\n"
+
+
 def to_markdown(res: dict) -> str:
     (th, wh), (tl, wl) = res["high"], res["low"]
     if res.get("policy") == "dt":
@@ -105,8 +144,10 @@ def main(argv=None):
     p.add_argument("--low", default="0:1", help="TARGET[:W] (default 0:1)")
     p.add_argument("--out", default=None, help="also write the table here (markdown)")
     p.add_argument("--plot", default=None, help="draw each seed's score and success under both rows (PNG)")
+    p.add_argument("--minus", nargs="+", default=None, metavar="SWEEP",
+                   help="a second group of sweeps (one a seed, same order): report the first group's effect minus its")
     args = p.parse_args(argv)
-    missing = [s for s in args.sweeps if not Path(s).is_file()]
+    missing = [s for s in args.sweeps + (args.minus or []) if not Path(s).is_file()]
     if missing:
         p.error(f"no such sweep file: {', '.join(missing)}")
     if args.plot:
@@ -115,9 +156,14 @@ def main(argv=None):
         require_plots()  # the [plots] extra's error now, before the files are read
     try:
         res = contrast(args.sweeps, parse_row(args.high), parse_row(args.low))
+        other = contrast(args.minus, parse_row(args.high), parse_row(args.low)) if args.minus else None
+        diff = difference(res, other) if other else None
     except ValueError as e:
         p.error(str(e))
     text = to_markdown(res)
+    if other:
+        text += "\n" + to_markdown(other) + difference_markdown(diff, res, other)
+        res = res | {"minus": other, "difference": diff}
     print(text, end="")
     if args.out:
         Path(args.out).write_text(text)

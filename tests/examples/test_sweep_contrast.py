@@ -93,3 +93,28 @@ def test_dt_sweeps_are_contrasted_by_target_alone_and_not_mixed_with_lpt(tmp_pat
     with pytest.raises(SystemExit):
         sweep_contrast.main([str(a), "--high", "q0.9"])
     assert "has no row q0.9:1 (it has 0, data_max)" in capsys.readouterr().err
+
+
+def test_minus_pairs_each_seeds_effect_with_the_other_groups(tmp_path, capsys):
+    lpt = [write_sweep(tmp_path / f"lpt{i}.json", rows) for i, rows in enumerate([
+        [("0", 0.0, 1.0, 2.0, [True, False]), ("data_max", 52.0, 1.0, 5.0, [True, True])],      # +3, +50 %
+        [("0", 0.0, 1.0, 4.0, [False, False]), ("data_max", 52.0, 1.0, 4.5, [True, False])]])]  # +0.5, +50 %
+    dt = [write_sweep(tmp_path / f"dt{i}.json", rows, policy="dt") for i, rows in enumerate([
+        [("0", 0.0, None, 1.0, [False, False]), ("data_max", 52.0, None, 9.0, [True, True])],   # +8, +100 %
+        [("0", 0.0, None, 6.0, [True, False]), ("data_max", 52.0, None, 5.0, [True, False])]])]  # -1, 0
+    res = sweep_contrast.main([*map(str, lpt), "--minus", *map(str, dt), "--out", str(tmp_path / "c.md")])
+    diff = res["difference"]
+    assert diff["d_score"]["per_seed"] == [-5.0, 1.5] and diff["d_score"]["mean"] == -1.75
+    assert diff["d_success"]["per_seed"] == [-0.5, 0.5] and diff["d_success"]["positive_seeds"] == 1
+    assert diff["d_score"]["ci95"] == pytest.approx(bootstrap_ci([-5.0, 1.5]))
+    assert res["minus"]["policy"] == "dt" and res["policy"] == "lpt"
+    text = (tmp_path / "c.md").read_text()
+    assert "minus the second's (DT), paired by seed" in text and "score: -1.75" in text
+    with pytest.raises(SystemExit):
+        sweep_contrast.main([*map(str, lpt), "--minus", str(dt[0])])
+    assert "--minus needs as many sweeps as the first group: 2 against 1" in capsys.readouterr().err
+    short = write_sweep(tmp_path / "short.json", [("0", 0.0, None, 1.0, [True]), ("data_max", 52.0, None, 2.0, [True])],
+                        policy="dt")
+    with pytest.raises(SystemExit):
+        sweep_contrast.main([str(lpt[0]), "--minus", str(short)])
+    assert "pair sweeps of the same starts" in capsys.readouterr().err
