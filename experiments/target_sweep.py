@@ -96,9 +96,20 @@ def main(argv=None):
         print(f"training posteriors ||z0|| {post_norm:.2f}; data returns max {float(train.returns.max()):g}; planning: "
               f"{cfg.plan_langevin_steps} Langevin steps of {cfg.plan_step_size:g}")
     print("| y | w | r(U(z)) | ||z0|| | score | return | success |\n| --- | --- | --- | --- | --- | --- | --- |")
+    targets = []  # every target resolved before any episode is played: a bad one costs nothing
     for t in args.targets:
-        y = float(torch.quantile(train.returns.float(), float(t[1:]))) if t.startswith("q") else resolve_target(
-            t, cfg, {"return_max": float(train.returns.max())}, train.ref_scores)
+        try:
+            if t.startswith("q"):
+                q = float(t[1:])
+                if not 0 <= q <= 1:
+                    raise ValueError(f"a quantile target qF needs F in [0, 1], got {t!r}")
+                y = float(torch.quantile(train.returns.float(), q))
+            else:
+                y = resolve_target(t, cfg, {"return_max": float(train.returns.max())}, train.ref_scores)
+        except ValueError as e:
+            p.error(f"--targets {t}: {e}")
+        targets.append((t, y))
+    for t, y in targets:
         for w in weights:
             if dt is not None:  # the DT baseline's token at y: nothing is planned
                 actor, pred, z0_norm = dt.policy(y), None, None

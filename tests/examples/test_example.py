@@ -137,7 +137,8 @@ def test_target_sweep_plays_the_saved_dt_with_its_token_at_each_target(smoke, tm
     ckpt = [str(out / "seed0" / "checkpoint.pt"), "--root", str(root)]
     for extra, expected in ((["--weights", "1"], "--policy dt has none"),
                             (["--plan-steps", "3"], "--plan-steps set how LPT plans"),
-                            (["--dt-file", str(tmp_path / "x.pt")], "no DT baseline file")):
+                            (["--dt-file", str(tmp_path / "x.pt")], "no DT baseline file"),
+                            (["--targets", "0", "q1.5"], "--targets q1.5: a quantile target qF needs F in [0, 1]")):
         with pytest.raises(SystemExit):
             sweep.main(ckpt + ["--policy", "dt", *extra])
         assert expected in capsys.readouterr().err
