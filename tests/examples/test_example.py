@@ -107,9 +107,7 @@ def test_diagnostics_cli_plans_from_the_chain_or_from_noise(smoke, capsys):
 
 
 def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("target_sweep", ROOT / "experiments" / "target_sweep.py")
-    sweep = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(sweep)
+    sweep = load_example("target_sweep", "experiments")
     root, out, _ = smoke
     ckpt = [str(out / "seed0" / "checkpoint.pt"), "--root", str(root)]
     with pytest.raises(SystemExit):
@@ -130,9 +128,7 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
 
 @pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the DT baseline needs transformers")
 def test_target_sweep_plays_the_saved_dt_with_its_token_at_each_target(smoke, tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location("target_sweep", ROOT / "experiments" / "target_sweep.py")
-    sweep = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(sweep)
+    sweep = load_example("target_sweep", "experiments")
     root, out, _ = smoke
     ckpt = [str(out / "seed0" / "checkpoint.pt"), "--root", str(root)]
     for extra, expected in ((["--weights", "1"], "--policy dt has none"),

@@ -1,17 +1,14 @@
 """experiments/sweep_contrast.py: the y-contrast of target sweeps, against differences worked out by hand."""
-import importlib.util
 import json
 
 import numpy as np
 import pytest
-from _examples import ROOT
+from _examples import load_example
 
 from torchrl_lpt import plots
 from torchrl_lpt.eval import bootstrap_ci
 
-spec = importlib.util.spec_from_file_location("sweep_contrast", ROOT / "experiments" / "sweep_contrast.py")
-sweep_contrast = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(sweep_contrast)
+sweep_contrast = load_example("sweep_contrast", "experiments")
 
 
 def write_sweep(path, rows, policy=None):
