@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -334,8 +335,6 @@ def load_dt(source) -> DTResult:
         ValueError: the state is not a DT baseline's (e.g. a BC file, or an LPT checkpoint), or
             its weights do not fit its own config.
     """
-    from pathlib import Path
-
     where = "state"
     if isinstance(source, (str, Path)):
         where = str(source)
