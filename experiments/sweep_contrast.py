@@ -5,16 +5,16 @@
 
 Reads the ``--out`` JSON of ``experiments/target_sweep.py`` for each seed (one model a file) and,
 for two rows ``TARGET:W`` of each, the score and success rate planned for ``--high`` minus the
-same for ``--low``. Sweeps of the DT baseline (``target_sweep.py --policy dt``) have no weight:
-their rows are found by ``TARGET`` alone, and all files must come from the same policy.
-
-``--minus OTHER...`` contrasts a second group of sweeps the same way (e.g. the same seeds' DT
-baselines, on the same starts) and reports the difference of the two effects, paired by seed
-in the order the files are given: does the behaviour of one method follow ``y`` more than the
-other's? Both rows of a sweep play the same episode starts (``evaluate(seed=0)``), so
+same for ``--low``. Both rows of a sweep play the same episode starts (``evaluate(seed=0)``), so
 the difference is paired by episode within a seed and by seed across files; the interval is the
 95 % bootstrap over seeds of the per-seed differences (the same ``bootstrap_ci`` as the score
 tables). Within each seed it also counts the episodes that succeed under one plan only.
+
+Sweeps of the DT baseline (``target_sweep.py --policy dt``) have no weight: their rows are found
+by ``TARGET`` alone, and all files must come from the same policy. ``--minus OTHER...`` contrasts
+a second group of sweeps the same way (e.g. the same seeds' DT baselines, on the same starts) and
+reports the difference of the two effects, paired by seed in the order the files are given: does
+the behaviour of one method follow ``y`` more than the other's?
 """
 from __future__ import annotations
 
@@ -73,9 +73,24 @@ def contrast(paths, high: tuple[str, float], low: tuple[str, float]) -> dict:
     for key in ("d_score", "d_success"):
         vals = [r[key] for r in per_file if key in r]
         if len(vals) == len(per_file):
-            out[key] = {"mean": float(np.mean(vals)), "ci95": bootstrap_ci(vals),
-                        "positive_seeds": int(sum(v > 0 for v in vals)), "n_seeds": len(vals)}
+            out[key] = summarise(vals)
     return out
+
+
+def summarise(vals) -> dict:
+    """Per-seed differences -> their mean, 95 % bootstrap interval and how many seeds are positive."""
+    return {"per_seed": [float(v) for v in vals], "mean": float(np.mean(vals)), "ci95": bootstrap_ci(vals),
+            "positive_seeds": int(sum(v > 0 for v in vals)), "n_seeds": len(vals)}
+
+
+SUMMARIES = (("d_score", "score", "{:+.2f}"), ("d_success", "success rate", "{:+.1%}"))
+
+
+def summary_line(label: str, d: dict, fmt: str, per_seed: bool = False) -> str:
+    lo, hi = d["ci95"]
+    per = f"; per seed {', '.join(fmt.format(v) for v in d['per_seed'])}" if per_seed else ""
+    return (f"- {label}: {fmt.format(d['mean'])} [{fmt.format(lo)}, {fmt.format(hi)}] (95 % bootstrap over "
+            f"{d['n_seeds']} seeds{per}), positive in {d['positive_seeds']} of {d['n_seeds']}")
 
 
 def difference(a: dict, b: dict) -> dict:
@@ -90,9 +105,7 @@ def difference(a: dict, b: dict) -> dict:
                              "pair sweeps of the same starts")
     for key in ("d_score", "d_success"):
         if key in a and key in b:
-            vals = [x[key] - y[key] for x, y in zip(a["per_seed"], b["per_seed"])]
-            out[key] = {"per_seed": vals, "mean": float(np.mean(vals)), "ci95": bootstrap_ci(vals),
-                        "positive_seeds": int(sum(v > 0 for v in vals)), "n_seeds": len(vals)}
+            out[key] = summarise([x[key] - y[key] for x, y in zip(a["per_seed"], b["per_seed"])])
     return out
 
 
@@ -100,14 +113,7 @@ def difference_markdown(diff: dict, a: dict, b: dict) -> str:
     name = {"lpt": "LPT", "dt": "DT"}
     lines = [f"\nEffect of the first group ({name.get(a['policy'], a['policy'])}) minus the second's "
              f"({name.get(b['policy'], b['policy'])}), paired by seed:", ""]
-    for key, label, fmt in (("d_score", "score", "{:+.2f}"), ("d_success", "success rate", "{:+.1%}")):
-        if key in diff:
-            d = diff[key]
-            lo, hi = d["ci95"]
-            per = ", ".join(fmt.format(v) for v in d["per_seed"])
-            lines.append(f"- {label}: {fmt.format(d['mean'])} [{fmt.format(lo)}, {fmt.format(hi)}] (95 % bootstrap "
-                         f"over {d['n_seeds']} seeds; per seed {per}), positive in {d['positive_seeds']} of "
-                         f"{d['n_seeds']}")
+    lines += [summary_line(label, diff[key], fmt, per_seed=True) for key, label, fmt in SUMMARIES if key in diff]
     return "\n".join(lines) + "\n"
 
 
@@ -127,13 +133,7 @@ def to_markdown(res: dict) -> str:
         lines.append(f"| {Path(r['file']).name} | {r['y_high']:.3g} / {r['y_low']:.3g} | {pred} | "
                      f"{r['score_high']:.1f} / {r['score_low']:.1f} | {succ} | {only} |")
     lines.append("")
-    for key, name, fmt in (("d_score", "score", "{:+.2f}"), ("d_success", "success rate", "{:+.1%}")):
-        if key in res:
-            d = res[key]
-            lo, hi = d["ci95"]
-            lines.append(f"- {name} difference: {fmt.format(d['mean'])} [{fmt.format(lo)}, {fmt.format(hi)}] "
-                         f"(95 % bootstrap over {d['n_seeds']} seeds), positive in {d['positive_seeds']} of "
-                         f"{d['n_seeds']}")
+    lines += [summary_line(f"{label} difference", res[key], fmt) for key, label, fmt in SUMMARIES if key in res]
     return "\n".join(lines) + "\n"
 
 
