@@ -45,3 +45,33 @@ def test_ci_runs_the_readme_test_command():
     ci = (ROOT / ".ci" / "run").read_text()
     assert test.strip() in ci
     assert "torch==2.13.0" in install and install.split("&&")[0].strip().replace("pip ", "") in ci
+
+
+def _unclosed_fences(text: str) -> list[int]:
+    """Line numbers where a code fence goes wrong: text after a closing fence, or a fence never closed.
+
+    Inside a fenced block only a bare ``` closes it (CommonMark); a line like "``` more text" does
+    not, so the block silently runs on and swallows the prose after it.
+    """
+    bad, open_at = [], None
+    for number, line in enumerate(text.splitlines(), 1):
+        if not line.startswith("```"):
+            continue
+        if open_at is None:
+            open_at = number
+        elif line.rstrip() == "```":
+            open_at = None
+        else:
+            bad.append(number)
+    return bad + ([open_at] if open_at is not None else [])
+
+
+def test_fence_checker_finds_prose_on_a_closing_fence():
+    assert _unclosed_fences("```bash\nls\n```\ntext\n```python\nx = 1\n```\n") == []
+    assert _unclosed_fences("```bash\nls\n``` The second runs\ntext\n") == [3, 1]
+
+
+def test_markdown_code_fences_close():
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    broken = {p.name: lines for p in pages if (lines := _unclosed_fences(p.read_text()))}
+    assert not broken, f"code fences with text after them or never closed (file: lines): {broken}"
