@@ -11,7 +11,8 @@ Configuration: flags for the run (below), then ``key=value`` overrides of the
 preset's :class:`~torchrl_lpt.config.LPTConfig` fields (``hidden=64 lr=3e-4``),
 and ``dt.key=value`` / ``bc.`` / ``cql.`` / ``iql.`` for the baselines' configs (``--baseline``).
 ``--profile small`` (default) shrinks the preset so that it trains on a CPU
-(:data:`SMALL`); ``--profile paper`` keeps the appendix-table sizes.
+(:data:`SMALL`) and gives the generator at least :data:`SMALL_DT`'s depth (two layers;
+``n_layers=1`` keeps maze2d-umaze's one); ``--profile paper`` keeps the appendix-table sizes.
 
 Steps, top to bottom: (1) parse the run config, (2) get the data (generate a
 maze on first use, or read a local Minari dataset), (3) pick the preset and the
@@ -63,6 +64,10 @@ from torchrl_lpt.train import TrainingRun
 # fewer Langevin steps for chains started from noise. The paper's sizes need a GPU.
 SMALL = dict(hidden=64, n_heads=4, latent_dim=16, batch_size=16, langevin_steps=4, train_steps=250)
 SMALL_DT = dict(hidden=64, n_layers=2, n_heads=1, batch_size=64, train_steps=600)
+# The small profile's generator is never shallower than its DT baseline: the one-layer maze2d-umaze
+# preset (the paper's) scored below the same LPT with two layers on both U-mazes, 5 + 5 seeds
+# (docs/example.md, "A second generator layer, confirmed"). `n_layers=1` restores the paper's depth.
+SMALL_MIN_LAYERS = SMALL_DT["n_layers"]
 # Baselines on the same trajectories (torchrl_lpt.baselines; docs/baselines.md): --baseline NAME ->
 # (table label, module, config-override prefix, small-profile config, DT conditioning).
 BASELINES = {
@@ -229,7 +234,7 @@ def make_config(args, dataset_id: str, env_spec=None):
     cfg = get_preset(args.preset) if args.preset else preset_for(dataset_id, env_spec=env_spec)
     cfg = fit_horizon(cfg, env_spec)  # the evaluation horizon of the dataset's env, when it has one
     if args.profile == "small":
-        cfg = apply_overrides(cfg, SMALL)
+        cfg = apply_overrides(cfg, dict(SMALL, n_layers=max(cfg.n_layers, SMALL_MIN_LAYERS)))
     cfg = apply_overrides(cfg, lpt_over)
     baseline_cfgs = {}
     for name in dict.fromkeys(args.baseline):

@@ -135,10 +135,17 @@ def _norm(v):
     return tuple(v) if isinstance(v, (list, tuple)) else v
 
 
+def _override(value) -> str:
+    """A saved config value as the example's ``key=value`` override text (lists/tuples comma-joined)."""
+    return ",".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value)
+
+
 def check_architecture(saved_config: dict, cfg: LPTConfig, where: str = "checkpoint") -> None:
     """Raise ``ValueError`` if ``cfg`` shapes the parameters otherwise than the config a checkpoint saved
     (the fields of :data:`~torchrl_lpt.factory.MODEL_FIELDS`)."""
-    arch = [f"{k}: checkpoint {saved_config.get(k)!r}, config {getattr(cfg, k)!r}" for k in MODEL_FIELDS
-            if k in saved_config and _norm(saved_config[k]) != _norm(getattr(cfg, k))]
-    if arch:
-        raise ValueError(f"{where} has another model architecture than the config: " + "; ".join(arch))
+    differ = [k for k in MODEL_FIELDS if k in saved_config and _norm(saved_config[k]) != _norm(getattr(cfg, k))]
+    if differ:
+        arch = [f"{k}: checkpoint {saved_config[k]!r}, config {getattr(cfg, k)!r}" for k in differ]
+        keep = " ".join(f"{k}={_override(saved_config[k])}" for k in differ)
+        raise ValueError(f"{where} has another model architecture than the config: " + "; ".join(arch)
+                         + f" (to continue it, override the config with the checkpoint's: {keep})")

@@ -185,8 +185,26 @@ def test_resume_refuses_another_architecture(smoke, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(out, run)
     args = no_baselines(tiny_args(root, run, "--resume", "--no-plots"))
-    with pytest.raises(ValueError, match="another model architecture than the config: hidden: checkpoint 16, config 32"):
+    with pytest.raises(ValueError, match="another model architecture than the config: hidden: checkpoint 16, config 32"
+                       r".*override the config with the checkpoint's: hidden=16\)"):
         example.main([a if a != "hidden=16" else "hidden=32" for a in args])
+
+
+@pytest.mark.parametrize("dataset, profile, extra, layers", [
+    ("torchrl_lpt/maze2d-umaze-v0", "small", [], 2),         # the paper's 1 layer, raised to SMALL_DT's depth
+    ("torchrl_lpt/maze2d-umaze-stitch-v0", "small", [], 2),
+    ("torchrl_lpt/maze2d-umaze-v0", "small", ["n_layers=1"], 1),  # an explicit override wins
+    ("torchrl_lpt/maze2d-umaze-v0", "paper", [], 1),          # the paper profile keeps the table's depth
+    ("torchrl_lpt/maze2d-medium-v0", "small", [], 3),         # deeper presets are left as they are
+])
+def test_small_profile_generator_is_at_least_as_deep_as_its_dt(dataset, profile, extra, layers):
+    args = example.parse_args(["--dataset", dataset, "--profile", profile, "--baseline", "dt", *extra])
+    cfg, baselines = example.make_config(args, dataset)
+    assert cfg.n_layers == layers
+    if profile == "small":
+        assert cfg.hidden == example.SMALL["hidden"]  # the rest of the profile still applies
+        if not extra:
+            assert baselines["dt"].n_layers <= cfg.n_layers
 
 
 def test_unknown_preset_and_nan_target_are_refused(smoke, tmp_path):
