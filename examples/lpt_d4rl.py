@@ -64,9 +64,10 @@ from torchrl_lpt.train import TrainingRun
 # fewer Langevin steps for chains started from noise. The paper's sizes need a GPU.
 SMALL = dict(hidden=64, n_heads=4, latent_dim=16, batch_size=16, langevin_steps=4, train_steps=250)
 SMALL_DT = dict(hidden=64, n_layers=2, n_heads=1, batch_size=64, train_steps=600)
-# The small profile's generator is never shallower than its DT baseline: the one-layer maze2d-umaze
-# preset (the paper's) scored below the same LPT with two layers on both U-mazes, 5 + 5 seeds
-# (docs/example.md, "A second generator layer, confirmed"). `n_layers=1` restores the paper's depth.
+# The small profile's generator is never shallower than its DT baseline, so that the two are compared
+# at one depth; with the paper's one layer (maze2d-umaze) LPT scored below the same model with two on
+# both U-mazes, 5 + 5 seeds (docs/example.md, "A second generator layer, confirmed", which also says
+# what the second layer costs the plan). `n_layers=1` restores the paper's depth.
 SMALL_MIN_LAYERS = SMALL_DT["n_layers"]
 # Baselines on the same trajectories (torchrl_lpt.baselines; docs/baselines.md): --baseline NAME ->
 # (table label, module, config-override prefix, small-profile config, DT conditioning).
