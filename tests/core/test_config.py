@@ -105,3 +105,21 @@ def test_return_scale_std_puts_sigma_in_units_of_the_training_returns_spread():
     old = {k: v for k, v in spec.items() if k != "return_std"}  # a checkpoint written before the option
     with pytest.raises(ValueError, match="lacks; pass a number as return_scale"):
         return_scale(old, cfg)
+
+
+def test_architecture_mismatch_names_overrides_that_restore_the_checkpoint():
+    """The overrides the error suggests parse back into exactly the checkpoint's model fields."""
+    from dataclasses import asdict
+
+    from torchrl_lpt.checkpoint import check_architecture
+    from torchrl_lpt.factory import MODEL_FIELDS
+
+    saved = get_preset("maze2d-umaze", unet_dim_mults=(1, 2, 4))
+    cfg = get_preset("maze2d-umaze", n_layers=2, hidden=64)
+    with pytest.raises(ValueError, match="another model architecture") as err:
+        check_architecture(asdict(saved), cfg)
+    suggested = str(err.value).split("override the config with the checkpoint's: ")[1].rstrip(")").split()
+    assert sorted(s.split("=")[0] for s in suggested) == ["hidden", "n_layers", "unet_dim_mults"]
+    restored = apply_overrides(cfg, suggested)
+    assert all(getattr(restored, k) == getattr(saved, k) for k in MODEL_FIELDS)
+    check_architecture(asdict(saved), restored)  # no longer refused
