@@ -339,11 +339,20 @@ def main(argv=None) -> int:
     p.add_argument("--plan-init", choices=("chain", "noise"), default=None,
                    help="start of the planning chain: the best training trajectory's chain or noise "
                         "(default: the checkpoint's plan_init)")
+    p.add_argument("--plan-steps", type=int, default=None,
+                   help="planning Langevin steps (default: the checkpoint's plan_langevin_steps); 0 with "
+                        "--plan-init chain scores the best training trajectory's own chain")
+    p.add_argument("--plan-step-size", type=float, default=None,
+                   help="planning Langevin step (default: the checkpoint's plan_step_size)")
     p.add_argument("--n-traj", type=int, default=128)
     p.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = p.parse_args(argv)
     if args.n_traj < 2:
         p.error(f"--n-traj must be >= 2, got {args.n_traj}")
+    if args.plan_steps is not None and args.plan_steps < 0:
+        p.error(f"--plan-steps must be >= 0, got {args.plan_steps}")
+    if args.plan_step_size is not None and not (math.isfinite(args.plan_step_size) and args.plan_step_size > 0):
+        p.error(f"--plan-step-size must be a finite number > 0, got {args.plan_step_size}")
     torch.set_num_threads(1)
     try:
         loss, cfg, state = load_checkpoint(args.checkpoint)
@@ -366,7 +375,8 @@ def main(argv=None) -> int:
         init = best_chain(chains, dataset.returns) if (args.plan_init or cfg.plan_init) == "chain" else None
         d = diagnose_dataset(loss.eval(), dataset, target_return=target, heldout=heldout, n_traj=args.n_traj,
                              guidance_weight=args.guidance_weight, plan_init=init,
-                             plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size)
+                             plan_steps=cfg.plan_langevin_steps if args.plan_steps is None else args.plan_steps,
+                             plan_step_size=args.plan_step_size or cfg.plan_step_size)
     except (FileNotFoundError, KeyError, ValueError) as err:
         print(f"error: {err.args[0] if err.args else err}", file=sys.stderr)
         return 2

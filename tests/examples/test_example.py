@@ -106,6 +106,37 @@ def test_diagnostics_cli_plans_from_the_chain_or_from_noise(smoke, capsys):
     assert "invalid choice: 'best'" in capsys.readouterr().err
 
 
+def test_diagnostics_cli_sets_the_planning_sampler(smoke, capsys):
+    from torchrl_lpt.data import TrajectoryDataset
+    from torchrl_lpt.diagnostics import main as diagnose
+    from torchrl_lpt.factory import best_chain
+
+    root, out, _ = smoke
+    path = out / "seed0" / "checkpoint.pt"
+    ckpt = [str(path), "--root", str(root), "--n-traj", "4", "--json", "--plan-init", "chain"]
+    # no Langevin step from the chain: the plan is the best training trajectory's stored chain itself
+    assert diagnose(ckpt + ["--plan-steps", "0"]) == 0
+    still = json.loads(capsys.readouterr().out)
+    state = torch.load(path, weights_only=False)
+    data = TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root))
+    n_train = int(state["spec"]["n_traj"])
+    train = data if len(data) == n_train else data.split((len(data) - n_train) / len(data), seed=0)[0]
+    chain = best_chain(state["chains"], train.returns)
+    assert still["plan_z0_norm"] == pytest.approx(float(chain.flatten().norm()), rel=1e-5)
+    # the step size reaches the sampler (another plan) and nothing else (the same posterior figures)
+    figures = {}
+    for size in (None, "0.0045"):
+        assert diagnose(ckpt + (["--plan-step-size", size] if size else [])) == 0
+        figures[size] = json.loads(capsys.readouterr().out)
+    assert len({still["plan_z0_norm"], figures[None]["plan_z0_norm"], figures["0.0045"]["plan_z0_norm"]}) == 3
+    assert still["info_gain"] == figures[None]["info_gain"] == figures["0.0045"]["info_gain"]
+    for bad, msg in ((["--plan-steps", "-1"], "--plan-steps must be >= 0"),
+                     (["--plan-step-size", "0"], "--plan-step-size must be a finite number > 0")):
+        with pytest.raises(SystemExit):
+            diagnose(ckpt + bad)
+        assert msg in capsys.readouterr().err
+
+
 def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_path, capsys):
     sweep = load_example("target_sweep", "experiments")
     root, out, _ = smoke
