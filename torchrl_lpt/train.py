@@ -335,11 +335,13 @@ class TrainingRun:
         columns = chain_columns(self.replay_buffer)
         return columns if self.ddp is None else self.ddp.gather_chains(columns)
 
-    def save(self, step: int) -> None:
-        """Write the checkpoint at ``step`` (collective under data parallelism: rank 0 writes)."""
+    def save(self, step: int, train_time: float | None = None) -> None:
+        """Write the checkpoint at ``step`` (collective under data parallelism: rank 0 writes), with
+        ``train_time`` (default: :meth:`train_time` now) as its ``extra["train_time_s"]``."""
         if self.checkpoint is None:
             return
-        columns, extra = self.chains(), {"history": self.history, "train_time_s": self.train_time()}
+        train_time = self.train_time() if train_time is None else train_time
+        columns, extra = self.chains(), {"history": self.history, "train_time_s": train_time}
         if self.ddp is not None:  # collective: every rank takes part, rank 0 writes
             extra.update(rng_ranks=self.ddp.gather_rng(), world_size=self.ddp.world_size)
             if not self.main:
@@ -414,14 +416,17 @@ class TrainingRun:
         total = self.total
         if self.eval_fn is not None and self._last_eval != total:
             self.evaluate(total)
-        self.save(total)
+        # the training time ends here: the final checkpoint and the result carry the same figure
+        # (writing the checkpoint is not training)
+        train_time = self.train_time()
+        self.save(total, train_time)
         if self.ddp is not None:  # the returned buffer of rank 0 holds every rank's chains (TrainResult.chains)
             columns = self.chains()
             if self.main:
                 set_chain_columns(self.replay_buffer, columns)
         self.loss.eval().cpu()
         return TrainResult(loss=self.loss, replay_buffer=self.replay_buffer, cfg=self.cfg, spec=self.spec,
-                           step=total, history=self.history, checkpoint=self.checkpoint, wall_time=self.train_time())
+                           step=total, history=self.history, checkpoint=self.checkpoint, wall_time=train_time)
 
     def train_time(self) -> float:
         """Seconds of training so far, summed over the runs this one resumes (from the first step of this

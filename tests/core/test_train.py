@@ -98,7 +98,8 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_matches_an_uninterrupted_run(tmp_p
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
     resumed = train(ds, CFG, checkpoint=ckpt, resume=True, eval_fn=lambda step, loss, chains: {}, **kw)
     assert resumed.wall_time > time_before  # the training time is summed over the runs, not restarted
-    assert read_checkpoint(ckpt)["extra"]["train_time_s"] == pytest.approx(resumed.wall_time, abs=0.05)
+    # the final checkpoint and the result report one figure, however long the write took
+    assert read_checkpoint(ckpt)["extra"]["train_time_s"] == resumed.wall_time
     a, b = _params(straight.loss), _params(resumed.loss)
     assert a.keys() == b.keys()
     for k in a:
