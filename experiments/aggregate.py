@@ -3,6 +3,7 @@
     python experiments/aggregate.py runs/a runs/b --out docs/results_umaze.md [--plot docs/figures/x.png]
     python experiments/aggregate.py runs/lpt_new:LPT,LPT-EI runs/baselines:DT-final,BC   # methods from each run
 
+A ``RUN`` may be a glob (``runs/umaze/s*:LPT,LPT-EI``, quoted or not), expanded here.
 ``RUN:M1,M2`` takes only those methods of a run (with ``LPT`` come its diagnostics and training
 time), so that one seed's methods can come from several runs on the same data (e.g. a new LPT
 setting next to baselines trained before); a method of one seed in two runs is an error.
@@ -14,6 +15,7 @@ of LPT (mean over seeds).
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 from pathlib import Path
 
@@ -34,11 +36,27 @@ def parse_run(spec) -> tuple[Path, list[str] | None]:
     return Path(spec), None
 
 
+def expand(specs) -> list[tuple[Path, list[str] | None]]:
+    """:func:`parse_run` of each spec, a glob in its run part expanded (sorted): ``RUN/s*:LPT,LPT-EI`` is every
+    ``RUN/s*`` that holds a ``results.json`` (the shell leaves such a word alone: no file is named
+    ``s*:LPT,LPT-EI``). A pattern that matches no run is an error."""
+    out = []
+    for spec in specs:
+        path, wanted = parse_run(spec)
+        if not (path / "results.json").exists() and glob.has_magic(str(path)):
+            matches = sorted(Path(m) for m in glob.glob(str(path)) if (Path(m) / "results.json").is_file())
+            if not matches:
+                raise ValueError(f"{spec}: no run (a folder with a results.json) matches {str(path)!r}")
+            out += [(m, wanted) for m in matches]
+        else:
+            out.append((path, wanted))
+    return out
+
+
 def load(specs):
     """Merge the runs' per-seed results: ``(per_seed, meta)``; ``meta`` is the first run's payload."""
     per_seed, meta, datasets = {}, None, set()
-    for spec in specs:
-        path, wanted = parse_run(spec)
+    for path, wanted in expand(specs):
         payload = json.loads((path / "results.json").read_text())
         meta = meta or payload
         datasets.add(payload["dataset"])
@@ -141,7 +159,10 @@ def main(argv=None):
     p.add_argument("--paired", action="append", default=[], metavar="METHOD",
                    help="also print METHOD minus every other method, paired by seed (repeatable)")
     args = p.parse_args(argv)
-    per_seed, meta = load(args.runs)
+    try:
+        per_seed, meta = load(args.runs)
+    except (ValueError, FileNotFoundError) as e:  # a run that is not one, a method it lacks: say which
+        p.error(str(e))
     text = "\n\n".join([table(per_seed, meta)] + [paired(per_seed, m) for m in args.paired])
     print(text)
     if args.out:

@@ -72,6 +72,18 @@ def test_aggregate_merges_runs_by_seed(tmp_path):
         aggregate.paired(per_seed, "DT")
     with pytest.raises(ValueError, match="has no method \\['DT'\\]"):
         aggregate.load([f"{a}:DT"])
+    # a glob in the run part, as the docs write it (the shell passes "DIR/s*:M" through unexpanded)
+    seeds = tmp_path / "seeds"
+    for s in (0, 1):
+        (seeds / f"s{s}").mkdir(parents=True)
+        (seeds / f"s{s}" / "results.json").write_text(json.dumps(
+            {"dataset": "x", "score_label": "normalized score", "target_return": 1.0, "episodes": 2, "train_steps": 3,
+             "per_seed": {str(s): {"LPT": {"score": 10.0 + s, "success": None}, "BC": {"score": 0.0, "success": None}}}}))
+    (seeds / "notes").mkdir()  # no results.json: not a run
+    per_seed, _ = aggregate.load([f"{seeds}/*:LPT"])
+    assert {k: v["LPT"]["score"] for k, v in per_seed.items()} == {"0": 10.0, "1": 11.0}
+    with pytest.raises(ValueError, match="no run .* matches"):
+        aggregate.load([f"{tmp_path}/nothing*:LPT"])
 
 
 def test_aggregate_gives_each_diagnostic_its_interval_over_seeds(tmp_path):
