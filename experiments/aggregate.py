@@ -161,9 +161,9 @@ def main(argv=None):
     args = p.parse_args(argv)
     try:
         per_seed, meta = load(args.runs)
+        text = "\n\n".join([table(per_seed, meta)] + [paired(per_seed, m) for m in args.paired])
     except (ValueError, FileNotFoundError) as e:  # a run that is not one, a method it lacks: say which
         p.error(str(e))
-    text = "\n\n".join([table(per_seed, meta)] + [paired(per_seed, m) for m in args.paired])
     print(text)
     if args.out:
         Path(args.out).write_text(text + "\n")
