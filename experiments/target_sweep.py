@@ -50,13 +50,13 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--plan-init", choices=["chain", "noise"], default=None, help="default: the run's config")
     p.add_argument("--plan-step-size", type=float, default=None, help="planning Langevin step (default: the run's)")
-    p.add_argument("--plan-steps", type=int, default=None, help="planning Langevin steps (default: the run's)")
+    p.add_argument("--plan-steps", type=int, default=None, help="planning Langevin steps (default: the run's; 0: the start is the plan)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
     if args.plan_step_size is not None and not args.plan_step_size > 0:
         p.error(f"--plan-step-size must be > 0, got {args.plan_step_size}")
-    if args.plan_steps is not None and args.plan_steps < 1:
-        p.error(f"--plan-steps must be >= 1, got {args.plan_steps}")
+    if args.plan_steps is not None and args.plan_steps < 0:
+        p.error(f"--plan-steps must be >= 0 (0: the start is the plan), got {args.plan_steps}")
     if args.episodes < 1:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     if not Path(args.checkpoint).is_file():
@@ -81,7 +81,7 @@ def main(argv=None):
     loss, cfg, state = load_checkpoint(args.checkpoint)
     loss.eval()
     cfg = dataclasses.replace(cfg, plan_step_size=args.plan_step_size or cfg.plan_step_size,
-                              plan_langevin_steps=args.plan_steps or cfg.plan_langevin_steps)
+                              plan_langevin_steps=cfg.plan_langevin_steps if args.plan_steps is None else args.plan_steps)
     full = TrajectoryDataset.from_minari(state["spec"]["source"], root=args.root)
     n_train = state["spec"]["n_traj"]
     train = full if n_train == len(full) else full.split((len(full) - n_train) / len(full), seed=0)[0]

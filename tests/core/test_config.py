@@ -41,6 +41,19 @@ def test_overrides_parse_types_and_refuse_bad_input():
         get_preset("maze3d")
 
 
+@pytest.mark.parametrize("field,bad", [
+    ("return_sigma", 0.0), ("return_weight", -0.25), ("dropout", 1.0), ("weight_decay", -1e-4),
+    ("langevin_steps_persistent", -1), ("plan_langevin_steps", -1), ("guidance_weight", -1.0),
+    ("guidance_weight_ei", float("nan")),
+])
+def test_a_value_out_of_range_is_refused_when_the_config_is_made(field, bad):
+    # before any training: a zero sigma divided the return term by zero, a negative planning step count
+    # failed only when the first episode was planned, after the whole training run
+    with pytest.raises(ValueError, match=f"LPTConfig.{field}=.* is invalid"):
+        get_preset("maze2d-umaze", **{field: bad})
+    get_preset("maze2d-umaze", plan_langevin_steps=0, langevin_steps_persistent=0, guidance_weight=0.0)  # edges: allowed
+
+
 def test_antmaze_horizon_comes_from_the_env_spec():
     import json
 

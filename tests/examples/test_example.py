@@ -142,8 +142,15 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
     root, out, _ = smoke
     ckpt = [str(out / "seed0" / "checkpoint.pt"), "--root", str(root)]
     with pytest.raises(SystemExit):
-        sweep.main(ckpt + ["--plan-steps", "0"])
-    assert "--plan-steps must be >= 1" in capsys.readouterr().err
+        sweep.main(ckpt + ["--plan-steps", "-1"])
+    assert "--plan-steps must be >= 0" in capsys.readouterr().err
+    # 0 steps from the chain: every plan is the best training trajectory's chain, whatever the target
+    sweep.main(ckpt + ["--targets", "0", "data_max", "--weights", "1", "--episodes", "2", "--plan-steps", "0",
+                       "--plan-init", "chain", "--out", str(tmp_path / "still.json")])
+    still = json.loads((tmp_path / "still.json").read_text())
+    assert still["plan_langevin_steps"] == 0
+    assert still["rows"][0]["plan_z0_norm"] == still["rows"][1]["plan_z0_norm"]
+    assert still["rows"][0]["plan_return_pred"] == pytest.approx(still["rows"][1]["plan_return_pred"])
     sweep.main(ckpt + ["--targets", "0", "data_max", "--weights", "1", "3", "--episodes", "2",
                        "--out", str(tmp_path / "sweep.json")])
     rows = json.loads((tmp_path / "sweep.json").read_text())["rows"]
