@@ -442,3 +442,42 @@ def test_resume_command_under_torchrun_relaunches_torchrun(monkeypatch):
         "torchrun --nproc_per_node 2 examples/lpt_d4rl.py --resume --out runs/x"
     monkeypatch.delenv("WORLD_SIZE")
     assert example.resume_command(["--out", "runs/x"]).startswith("python examples/lpt_d4rl.py --resume")
+
+
+def test_posterior_plans_play_the_posteriors_of_the_trajectories_nearest_each_target(smoke, tmp_path, capsys):
+    plans = load_example("posterior_plans", "experiments")
+    contrast = load_example("sweep_contrast", "experiments")
+    from torchrl_lpt.checkpoint import load_checkpoint
+    from torchrl_lpt.data import TrajectoryDataset
+
+    root, out, _ = smoke
+    path = out / "seed0" / "checkpoint.pt"
+    for bad, msg in ((["--k", "0"], "--k must be >= 1"), (["--k", "100000"], "is more than the"),
+                     (["--targets", "q2"], "--targets q2")):
+        with pytest.raises(SystemExit):
+            plans.main([str(path), "--root", str(root), "--episodes", "2"] + bad)
+        assert msg in capsys.readouterr().err
+    plans.main([str(path), "--root", str(root), "--targets", "0", "data_max", "--k", "3", "--episodes", "2",
+                "--out", str(tmp_path / "post.json")])
+    rows = json.loads((tmp_path / "post.json").read_text())["rows"]
+    loss, cfg, state = load_checkpoint(path)
+    data = TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root))
+    n_train = int(state["spec"]["n_traj"])
+    train = data if len(data) == n_train else data.split((len(data) - n_train) / len(data), seed=0)[0]
+    returns = sorted(train.returns.float().tolist())
+    assert [r["target"] for r in rows] == ["0", "data_max"] and all(len(r["returns"]) == 2 for r in rows)
+    # the bank of each target: the k returns nearest it (for the best return, the k best)
+    assert sorted(rows[1]["bank_returns"]) == pytest.approx(returns[-3:])
+    assert max(abs(r) for r in rows[0]["bank_returns"]) <= sorted(abs(r) for r in returns)[2] + 1e-6
+    # sweep_contrast reads the rows (no weight, like DT's) and pairs the two targets by episode
+    res = contrast.contrast([tmp_path / "post.json"], ("data_max", 1.0), ("0", 1.0))
+    assert res["policy"] == "lpt-posteriors" and len(res["per_seed"]) == 1
+    # each plan the actor draws is one of its bank's posteriors, unchanged (no Langevin step)
+    bank, _ = plans.posterior_bank(loss.eval(), train, float(max(returns)), 3)
+    actor = plans.PosteriorBankActor(loss.prior, loss.trajectory_generator, loss.return_head,
+                                     target_return=max(returns), bank=bank).eval()
+    z0, _ = actor.plan(6)
+    assert all(any(torch.equal(row, b) for b in actor.bank) for row in z0)
+    with pytest.raises(ValueError, match="bank must be"):
+        plans.PosteriorBankActor(loss.prior, loss.trajectory_generator, loss.return_head, target_return=0.0,
+                                 bank=bank[:, 0])
