@@ -22,7 +22,6 @@ import sys
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from target_sweep import example_env_factory  # noqa: E402  (the example's env, as target_sweep plays it)
@@ -32,7 +31,7 @@ from torchrl_lpt.checkpoint import load_checkpoint  # noqa: E402
 from torchrl_lpt.data import TrajectoryDataset  # noqa: E402
 from torchrl_lpt.diagnostics import crop_batch, posterior_chains  # noqa: E402
 from torchrl_lpt.eval import evaluate  # noqa: E402
-from torchrl_lpt.factory import resolve_target  # noqa: E402
+from torchrl_lpt.factory import resolve_target, training_split  # noqa: E402
 
 
 class PosteriorBankActor(LPTActor):
@@ -47,9 +46,7 @@ class PosteriorBankActor(LPTActor):
 
     def plan(self, n: int, y=None, device=None):
         z0 = self.bank[torch.randint(len(self.bank), (n,), generator=self._pick)].to(device)
-        with torch.no_grad():
-            z = self.prior(TensorDict({self._z0_key: z0}, batch_size=[n])).get(self._latent_key)
-        return z0, z
+        return z0, self.latent(z0)
 
 
 def posterior_bank(loss, data: TrajectoryDataset, y: float, k: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -82,8 +79,7 @@ def main(argv=None):
     loss, cfg, state = load_checkpoint(args.checkpoint)
     loss.eval()
     full = TrajectoryDataset.from_minari(state["spec"]["source"], root=args.root)
-    n_train = state["spec"]["n_traj"]
-    train = full if n_train == len(full) else full.split((len(full) - n_train) / len(full), seed=0)[0]
+    train, _ = training_split(full, int(state["spec"]["n_traj"]), repr(state["spec"]["source"]))
     if args.k > len(train):
         p.error(f"--k {args.k} is more than the {len(train)} training trajectories")
     targets = []  # every target resolved before any episode is played
@@ -101,8 +97,7 @@ def main(argv=None):
         actor = PosteriorBankActor(loss.prior, loss.trajectory_generator, loss.return_head, target_return=y,
                                    bank=bank).eval()
         with torch.no_grad():  # r(U(z)) of the whole bank (drawing from it here would shift the episodes' draws)
-            z = actor.prior(TensorDict({actor._z0_key: actor.bank}, batch_size=[len(bank)])).get(actor._latent_key)
-            pred = float(loss.predict_return(z).mean())
+            pred = float(loss.predict_return(actor.latent(actor.bank)).mean())
         r = evaluate(actor, make_env, episodes=args.episodes, n_envs=args.episodes, seed=0,
                      ref_scores=train.ref_scores, max_steps=cfg.max_episode_steps, parallel=False)
         row = {"target": t, "y": y, "w": None, "k": args.k, "bank_returns": returns.tolist(),

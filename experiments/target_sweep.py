@@ -27,7 +27,7 @@ from torchrl_lpt.baselines.dt import load_dt
 from torchrl_lpt.checkpoint import load_checkpoint
 from torchrl_lpt.data import TrajectoryDataset
 from torchrl_lpt.eval import evaluate
-from torchrl_lpt.factory import best_chain, make_actor, resolve_target
+from torchrl_lpt.factory import best_chain, make_actor, resolve_target, training_split
 
 
 def example_env_factory():
@@ -83,8 +83,7 @@ def main(argv=None):
     cfg = dataclasses.replace(cfg, plan_step_size=args.plan_step_size or cfg.plan_step_size,
                               plan_langevin_steps=cfg.plan_langevin_steps if args.plan_steps is None else args.plan_steps)
     full = TrajectoryDataset.from_minari(state["spec"]["source"], root=args.root)
-    n_train = state["spec"]["n_traj"]
-    train = full if n_train == len(full) else full.split((len(full) - n_train) / len(full), seed=0)[0]
+    train, _ = training_split(full, int(state["spec"]["n_traj"]), repr(state["spec"]["source"]))
     init = best_chain(state["chains"], train.returns)
     post_norm = float(state["chains"]["z0_chain"][state["chains"]["z0_chain_valid"]].flatten(1).norm(dim=1).mean())
     make_env, _ = example_env_factory()(train, state["spec"]["source"], args.root)

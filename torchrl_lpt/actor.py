@@ -226,9 +226,12 @@ class LPTActor(TensorDictModuleBase):
             z0 = infer_plan(self.prior, self.return_head, y, self.latent_shape, guidance_weight=self.guidance_weight,
                             n_steps=self.langevin_steps, step_size=self.langevin_step_size, noise=self.langevin_noise,
                             z0_init=z0_init)
-        with torch.no_grad():
-            z = self.prior(TensorDict({self._z0_key: z0}, batch_size=[n])).get(self._latent_key)
-        return z0, z
+        return z0, self.latent(z0)
+
+    @torch.no_grad()
+    def latent(self, z0: torch.Tensor) -> torch.Tensor:
+        """``z = U(z0)`` ``[n, *latent_shape]`` of plans ``z0`` ``[n, *latent_shape]`` (the prior's map)."""
+        return self.prior(TensorDict({self._z0_key: z0}, batch_size=[z0.shape[0]])).get(self._latent_key)
 
     def _sampling(self) -> bool:
         if self.sample is not None:

@@ -324,7 +324,7 @@ def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_tra
 def main(argv=None) -> int:
     """``python -m torchrl_lpt.diagnostics CHECKPOINT [--dataset ID] [--heldout ID] [--root DIR] ...``."""
     from .checkpoint import load_checkpoint
-    from .factory import best_chain, resolve_target
+    from .factory import best_chain, resolve_target, training_split
     from .data import TrajectoryDataset
 
     p = argparse.ArgumentParser(prog="python -m torchrl_lpt.diagnostics",
@@ -360,15 +360,8 @@ def main(argv=None) -> int:
         dataset = TrajectoryDataset.from_minari(dataset_id, root=args.root)
         heldout = None if args.heldout is None else TrajectoryDataset.from_minari(
             args.heldout, root=args.heldout_root or args.root)
-        n_train = int(state["spec"]["n_traj"])
-        if len(dataset) != n_train:
-            # trained on dataset.split(f, seed=0), as examples/lpt_d4rl.py --heldout-fraction f does:
-            # the same split gives back the training part (for the chains) and the held-out one
-            if not 0 < n_train < len(dataset) - 1:
-                raise ValueError(f"the checkpoint was trained on {n_train} trajectories, {dataset_id!r} has "
-                                 f"{len(dataset)}: not this dataset nor a split of it")
-            dataset, split_heldout = dataset.split((len(dataset) - n_train) / len(dataset), seed=0)
-            heldout = split_heldout if heldout is None else heldout
+        dataset, split_heldout = training_split(dataset, int(state["spec"]["n_traj"]), repr(dataset_id))
+        heldout = split_heldout if heldout is None else heldout
         target = resolve_target(args.target_return, cfg, {"return_max": float(dataset.returns.max())},
                                 dataset.ref_scores)
         chains = state["chains"]

@@ -171,6 +171,22 @@ def resolve_target(target, cfg: LPTConfig, spec: dict, ref_scores=None) -> float
     return target
 
 
+def training_split(dataset, n_train: int, name: str = "the dataset"):
+    """``(training part, held-out part or None)`` of ``dataset`` for a model trained on ``n_train`` of its
+    trajectories: all of them, or ``dataset.split(f, seed=0)`` as examples/lpt_d4rl.py ``--heldout-fraction f``
+    does (the same split gives back the training part, whose rows the stored chains follow).
+
+    Raises:
+        ValueError: ``n_train`` is neither ``len(dataset)`` nor a split of it.
+    """
+    if len(dataset) == n_train:
+        return dataset, None
+    if not 0 < n_train < len(dataset) - 1:
+        raise ValueError(f"the checkpoint was trained on {n_train} trajectories, {name} has "
+                         f"{len(dataset)}: not this dataset nor a split of it")
+    return dataset.split((len(dataset) - n_train) / len(dataset), seed=0)
+
+
 def best_chain(chains: dict, returns: torch.Tensor) -> torch.Tensor | None:
     """The stored chain ``[*latent_shape]`` of the highest-return trajectory that has one (official plan init)."""
     valid = chains["z0_chain_valid"].bool()

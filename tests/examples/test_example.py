@@ -109,7 +109,7 @@ def test_diagnostics_cli_plans_from_the_chain_or_from_noise(smoke, capsys):
 def test_diagnostics_cli_sets_the_planning_sampler(smoke, capsys):
     from torchrl_lpt.data import TrajectoryDataset
     from torchrl_lpt.diagnostics import main as diagnose
-    from torchrl_lpt.factory import best_chain
+    from torchrl_lpt.factory import best_chain, training_split
 
     root, out, _ = smoke
     path = out / "seed0" / "checkpoint.pt"
@@ -119,8 +119,7 @@ def test_diagnostics_cli_sets_the_planning_sampler(smoke, capsys):
     still = json.loads(capsys.readouterr().out)
     state = torch.load(path, weights_only=False)
     data = TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root))
-    n_train = int(state["spec"]["n_traj"])
-    train = data if len(data) == n_train else data.split((len(data) - n_train) / len(data), seed=0)[0]
+    train, _ = training_split(data, int(state["spec"]["n_traj"]))
     chain = best_chain(state["chains"], train.returns)
     assert still["plan_z0_norm"] == pytest.approx(float(chain.flatten().norm()), rel=1e-5)
     # the step size reaches the sampler (another plan) and nothing else (the same posterior figures)
@@ -449,6 +448,7 @@ def test_posterior_plans_play_the_posteriors_of_the_trajectories_nearest_each_ta
     contrast = load_example("sweep_contrast", "experiments")
     from torchrl_lpt.checkpoint import load_checkpoint
     from torchrl_lpt.data import TrajectoryDataset
+    from torchrl_lpt.factory import training_split
 
     root, out, _ = smoke
     path = out / "seed0" / "checkpoint.pt"
@@ -462,8 +462,7 @@ def test_posterior_plans_play_the_posteriors_of_the_trajectories_nearest_each_ta
     rows = json.loads((tmp_path / "post.json").read_text())["rows"]
     loss, cfg, state = load_checkpoint(path)
     data = TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root))
-    n_train = int(state["spec"]["n_traj"])
-    train = data if len(data) == n_train else data.split((len(data) - n_train) / len(data), seed=0)[0]
+    train, _ = training_split(data, int(state["spec"]["n_traj"]))
     returns = sorted(train.returns.float().tolist())
     assert [r["target"] for r in rows] == ["0", "data_max"] and all(len(r["returns"]) == 2 for r in rows)
     # the bank of each target: the k returns nearest it (for the best return, the k best)
