@@ -54,7 +54,7 @@ from torchrl_lpt.data import CropToLongest, TrajectoryDataset, minari_io
 from torchrl_lpt.diagnostics import diagnose_dataset, unstable_guidance
 from torchrl_lpt.distributed import launched_by_torchrun, setup as setup_distributed
 from torchrl_lpt.eval import aggregate_seeds, evaluate
-from torchrl_lpt.factory import best_chain, dataset_spec, make_actor, resolve_target, return_scale
+from torchrl_lpt.factory import dataset_spec, make_actor, plan_starts, resolve_target, return_scale
 from torchrl_lpt.generators import GENERATORS, get_generator
 from torchrl_lpt.langevin import check_plan_target
 from torchrl_lpt.presets import fit_horizon, get_preset, preset_for
@@ -267,12 +267,13 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
                    max_steps=max_steps, parallel=args.parallel)
 
     def periodic_eval(step, loss, chains):
-        init = best_chain(chains, dataset.returns)
-        actor = make_actor(loss, cfg, target_return=target, init_chain=init)
+        starts = plan_starts(cfg, chains, dataset.returns)  # cfg.plan_init's: the best chain, or the chain bank
+        actor = make_actor(loss, cfg, target_return=target, **starts)
         metrics = evaluate(actor, make_env, seed=10_000 + seed, **eval_kw).summary()
         # the plan diagnostics as training goes (logged as diag/*): is the posterior collapsing?
-        d = diagnose_dataset(loss, dataset, heldout=heldout, target_return=target, plan_init=init, n_traj=32,
-                             n_top=8, plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)
+        d = diagnose_dataset(loss, dataset, heldout=heldout, target_return=target, plan_init=starts["init_chain"],
+                             plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k, n_traj=32, n_top=8,
+                             plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)
         return metrics | {f"diag/{k}": v for k, v in d.to_dict().items() if k != "n_traj"}
 
     # Algorithm 1. TrainingRun builds the model, optimizer and replay buffer (with a chain per trajectory),
@@ -292,13 +293,13 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
     train_time = result.wall_time  # summed over the runs a resumed one continues
     if not main_rank:
         return None
-    init = best_chain(result.chains(), dataset.returns)
+    starts = plan_starts(cfg, result.chains(), dataset.returns)
     # does the plan carry information? (posterior collapse check, torchrl_lpt.diagnostics)
     # (one set of posterior chains, one plan per guidance weight: LPT's and LPT-EI's)
     diagnostics = dict(zip(("LPT", "LPT-EI"), diagnose_dataset(
         result.loss, dataset, heldout=heldout, target_return=target,
-        guidance_weight=(cfg.guidance_weight, cfg.guidance_weight_ei), plan_init=init,
-        plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)))
+        guidance_weight=(cfg.guidance_weight, cfg.guidance_weight_ei), plan_init=starts["init_chain"],
+        plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k, plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)))
     print(f"seed {seed} plan diagnostics ({'held-out' if heldout is not None else 'training'} trajectories): "
           + diagnostics["LPT"].format())
     warning = unstable_guidance(diagnostics["LPT"], diagnostics["LPT-EI"], float(dataset.returns.float().std()))
@@ -306,7 +307,7 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         print(f"warning: seed {seed}, LPT-EI: {warning}")
     scores, rollouts = {}, {}
     for label, w in (("LPT", cfg.guidance_weight), ("LPT-EI", cfg.guidance_weight_ei)):
-        actor = make_actor(result.loss, cfg, target_return=target, guidance_weight=w, init_chain=init)
+        actor = make_actor(result.loss, cfg, target_return=target, guidance_weight=w, **starts)
         res = evaluate(actor, make_env, seed=seed, keep_rollouts=True, **eval_kw)
         scores[label], rollouts[label] = res, res.rollouts
         print(f"seed {seed} {label} (w={w}): {res.score_label} {res.score:.1f}, return {res.returns.mean():.1f}"

@@ -1,15 +1,18 @@
 """Plans taken from the posteriors of the training trajectories whose returns are nearest the target.
 
     python experiments/posterior_plans.py RUN/seed0/checkpoint.pt [--root DIR] [--targets 0 data_max] [--k 16]
-        [--episodes 100] [--out rows.json]
+        [--bank fresh|chains] [--plan-steps 0] [--episodes 100] [--out rows.json]
 
-An experiment, not the paper's planner. LPT plans ``z0 ~ p(z0) p(y | z)^w`` by Langevin
+Not the paper's planner: the product's ``plan_init="posteriors"`` (``--bank chains``) and the
+experiment it came from (``--bank fresh``). LPT plans ``z0 ~ p(z0) p(y | z)^w`` by Langevin
 (``experiments/target_sweep.py`` plays that). Under the model, ``p(z | y)`` is also
 ``∫ p(z | tau, y) p(tau | y) dtau``. This script estimates that integral from the data. For each
 target ``y`` it takes the ``--k`` training trajectories whose returns are nearest ``y``. It infers a
 fresh posterior ``z0 ~ p(z0 | tau, y_tau)`` for each, with the final model (30 Langevin steps from
 noise, as the diagnostics do). Each episode then plays one of them, drawn at random, with no planning
-steps. The rows have ``target_sweep.py``'s format (``w: null``), with the same episode starts
+steps. ``--bank chains`` takes the k trajectories' persistent training chains instead (no inference:
+what ``plan_init="posteriors"`` does); ``--plan-steps N`` runs N steps of the paper's Langevin
+(``w = 1``, the checkpoint's step size) from the draw. The rows have ``target_sweep.py``'s format (``w: null``), with the same episode starts
 (``evaluate(seed=0)``), so ``experiments/sweep_contrast.py`` compares the targets. A row of this
 script against the same target's row of ``target_sweep.py`` compares the two planners on the same
 starts.
@@ -31,22 +34,7 @@ from torchrl_lpt.checkpoint import load_checkpoint  # noqa: E402
 from torchrl_lpt.data import TrajectoryDataset  # noqa: E402
 from torchrl_lpt.diagnostics import crop_batch, posterior_chains  # noqa: E402
 from torchrl_lpt.eval import evaluate  # noqa: E402
-from torchrl_lpt.factory import resolve_target, training_split  # noqa: E402
-
-
-class PosteriorBankActor(LPTActor):
-    """An :class:`~torchrl_lpt.LPTActor` whose plan is one of ``bank`` (``[M, *latent_shape]`` z0's), drawn per plan."""
-
-    def __init__(self, *args, bank: torch.Tensor, seed: int = 1, **kwargs):
-        super().__init__(*args, **kwargs)
-        if bank.ndim != 1 + len(self.latent_shape) or tuple(bank.shape[1:]) != self.latent_shape or len(bank) == 0:
-            raise ValueError(f"bank must be [M >= 1, *{self.latent_shape}], got {tuple(bank.shape)}")
-        self.register_buffer("bank", bank.detach().float().clone())
-        self._pick = torch.Generator().manual_seed(seed)
-
-    def plan(self, n: int, y=None, device=None):
-        z0 = self.bank[torch.randint(len(self.bank), (n,), generator=self._pick)].to(device)
-        return z0, self.latent(z0)
+from torchrl_lpt.factory import chain_bank, resolve_target, training_split  # noqa: E402
 
 
 def posterior_bank(loss, data: TrajectoryDataset, y: float, k: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -66,11 +54,16 @@ def main(argv=None):
     p.add_argument("--root", default=None, help="Minari root (default $MINARI_DATASETS_PATH or ~/.minari/datasets)")
     p.add_argument("--targets", nargs="+", default=["0", "data_max"])
     p.add_argument("--k", type=int, default=16, help="training trajectories per target (nearest returns)")
+    p.add_argument("--bank", choices=("fresh", "chains"), default="fresh",
+                   help="fresh posteriors of the k trajectories (30 steps from noise), or their stored training chains")
+    p.add_argument("--plan-steps", type=int, default=0, help="Langevin steps of the paper's planner from the draw")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
     if args.k < 1:
         p.error(f"--k must be >= 1, got {args.k}")
+    if args.plan_steps < 0:
+        p.error(f"--plan-steps must be >= 0, got {args.plan_steps}")
     if args.episodes < 1:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     if not Path(args.checkpoint).is_file():
@@ -88,19 +81,31 @@ def main(argv=None):
             targets.append((t, resolve_target(t, cfg, {"return_max": float(train.returns.max())}, train.ref_scores)))
         except ValueError as e:
             p.error(f"--targets {t}: {e}")
+    stored = chain_bank(state["chains"], train.returns)
+    if args.bank == "chains" and stored is None:
+        p.error("--bank chains: the checkpoint stores no training chain")
     make_env, _ = example_env_factory()(train, state["spec"]["source"], args.root)
-    print(f"plans: fresh posteriors of the {args.k} training trajectories nearest each target, one per episode")
+    print(f"plans: {'fresh posteriors' if args.bank == 'fresh' else 'stored chains'} of the {args.k} training "
+          f"trajectories nearest each target, one per episode, then {args.plan_steps} Langevin steps")
     print("| y | returns of the k | r(U(z)) | score | return | success |\n| --- | --- | --- | --- | --- | --- |")
     rows = []
     for t, y in targets:
-        bank, returns = posterior_bank(loss, train, y, args.k)
-        actor = PosteriorBankActor(loss.prior, loss.trajectory_generator, loss.return_head, target_return=y,
-                                   bank=bank).eval()
+        if args.bank == "fresh":
+            bank, returns = posterior_bank(loss, train, y, args.k)
+        else:
+            nearest = torch.argsort((stored[1] - y).abs())[: args.k]
+            bank, returns = stored[0][nearest], stored[1][nearest]
+        # the product's actor: each plan starts from one of the bank's k rows nearest y (here: all of them)
+        actor = LPTActor(loss.prior, loss.trajectory_generator, loss.return_head, target_return=y,
+                         plan_init="posteriors", plan_bank=(bank, returns), plan_bank_k=args.k,
+                         langevin_steps=args.plan_steps, langevin_step_size=cfg.plan_step_size).eval()
         with torch.no_grad():  # r(U(z)) of the whole bank (drawing from it here would shift the episodes' draws)
-            pred = float(loss.predict_return(actor.latent(actor.bank)).mean())
+            pred = float(loss.predict_return(actor.latent(actor.bank_z0)).mean())
+        torch.manual_seed(0)  # the draws and the Langevin noise
         r = evaluate(actor, make_env, episodes=args.episodes, n_envs=args.episodes, seed=0,
                      ref_scores=train.ref_scores, max_steps=cfg.max_episode_steps, parallel=False)
-        row = {"target": t, "y": y, "w": None, "k": args.k, "bank_returns": returns.tolist(),
+        row = {"target": t, "y": y, "w": None, "k": args.k, "bank": args.bank, "plan_steps": args.plan_steps,
+               "bank_returns": returns.tolist(),
                "plan_return_pred": pred, "score": r.score, "return_mean": float(r.returns.mean()),
                "returns": r.returns.tolist(), "success": None if r.success is None else float(r.success.mean()),
                "successes": None if r.success is None else r.success.astype(bool).tolist()}
@@ -110,7 +115,8 @@ def main(argv=None):
               f"{row['return_mean']:.1f} | {success} |", flush=True)
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"policy": "lpt-posteriors", "k": args.k, "rows": rows}, f, indent=2)
+            json.dump({"policy": "lpt-posteriors", "k": args.k, "bank": args.bank, "plan_steps": args.plan_steps,
+                       "rows": rows}, f, indent=2)
 
 
 if __name__ == "__main__":

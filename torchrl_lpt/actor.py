@@ -11,7 +11,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Unbounded
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS, eval_mode, infer_plan
+from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS, eval_mode, infer_plan, nearest_return_starts
 from .modules.cache import TrajectoryKVCache
 from .modules.wiring import latent_key, single_in_key
 from .rolling import RollingWindow, discrete_action, with_newest, window_timesteps
@@ -87,9 +87,16 @@ class LPTActor(TensorDictModuleBase):
         guidance_weight: ``w`` (1 = LPT, > 1 = LPT-EI).
         langevin_steps, langevin_step_size, langevin_noise: the planning sampler's ``N``, ``s``
             (defaults: 20 steps of 0.045, the official code's; see :mod:`torchrl_lpt.langevin`).
-        plan_init: ``"noise"`` (the paper) or ``"chain"`` (start from ``init_chain``,
-            e.g. the stored chain of the best training trajectory, as the official code does).
+        plan_init: ``"noise"`` (the paper), ``"chain"`` (start from ``init_chain``,
+            e.g. the stored chain of the best training trajectory, as the official code does) or
+            ``"posteriors"`` (start each plan from a posterior of a training trajectory whose return
+            is near the target: ``plan_bank``; see :func:`~torchrl_lpt.langevin.nearest_return_starts`).
+            With ``langevin_steps=0`` the start is the plan.
         init_chain: ``[*latent_shape]`` starting point for ``plan_init="chain"``.
+        plan_bank: ``(z0 [M, *latent_shape], returns [M])`` for ``plan_init="posteriors"``, e.g.
+            :func:`~torchrl_lpt.factory.chain_bank` of the training chains.
+        plan_bank_k: each plan starts from one of the ``plan_bank_k`` bank rows whose returns are
+            nearest its target, drawn at random (default 16).
         sample: True: sample actions (Gaussian with the generator's ``action_std`` /
             categorical); False: the mean / argmax; None (default): follow the exploration type.
         kv_cache: act incrementally from a per-env key/value cache (see above). Default True.
@@ -112,6 +119,8 @@ class LPTActor(TensorDictModuleBase):
         langevin_noise: bool = True,
         plan_init: str = "noise",
         init_chain: torch.Tensor | None = None,
+        plan_bank: tuple[torch.Tensor, torch.Tensor] | None = None,
+        plan_bank_k: int = 16,
         sample: bool | None = None,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
@@ -134,8 +143,15 @@ class LPTActor(TensorDictModuleBase):
         self._latent_key = latent_key(prior, trajectory_generator, "trajectory_generator")
         gen = self.generator
         self.latent_shape = tuple(gen.latent_shape)
-        if plan_init not in ("noise", "chain"):
-            raise ValueError(f"plan_init must be 'noise' or 'chain', got {plan_init!r}")
+        if plan_init not in ("noise", "chain", "posteriors"):
+            raise ValueError(f"plan_init must be 'noise', 'chain' or 'posteriors', got {plan_init!r}")
+        self.register_buffer("bank_z0", None)
+        self.register_buffer("bank_returns", None)
+        self.plan_bank_k = None
+        if plan_init == "posteriors":
+            self._set_bank(plan_bank, plan_bank_k)
+        elif plan_bank is not None:
+            raise ValueError(f"plan_bank is used with plan_init='posteriors' only, got plan_init={plan_init!r}")
         if plan_init == "chain":
             if init_chain is None or tuple(init_chain.shape) != self.latent_shape:
                 raise ValueError(f"plan_init='chain' needs init_chain of shape {self.latent_shape}, got "
@@ -182,6 +198,24 @@ class LPTActor(TensorDictModuleBase):
         self.in_keys = [self.observation_key, self.is_init_key, *self.state_keys]
         self.out_keys = [self.action_key, *[("next", s) for s in self.state_keys]]
 
+    def _set_bank(self, plan_bank, k: int) -> None:
+        if plan_bank is None or len(plan_bank) != 2:
+            raise ValueError("plan_init='posteriors' needs plan_bank=(z0 [M, *latent_shape], returns [M]), e.g. "
+                             "torchrl_lpt.factory.chain_bank(chains, dataset.returns)")
+        z0, returns = (torch.as_tensor(t) for t in plan_bank)
+        if z0.ndim != 1 + len(self.latent_shape) or tuple(z0.shape[1:]) != self.latent_shape or len(z0) == 0:
+            raise ValueError(f"plan_bank's z0 must be [M >= 1, *{self.latent_shape}], got {tuple(z0.shape)}")
+        if tuple(returns.shape) != (len(z0),) or not torch.isfinite(returns.float()).all():
+            raise ValueError(f"plan_bank's returns must be [{len(z0)}] finite numbers (one per z0), "
+                             f"got shape {tuple(returns.shape)}")
+        if not torch.isfinite(z0.float()).all():
+            raise ValueError("plan_bank's z0 holds non-finite values")
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ValueError(f"plan_bank_k must be an int >= 1, got {k!r}")
+        self.register_buffer("bank_z0", z0.detach().float().clone())
+        self.register_buffer("bank_returns", returns.detach().float().clone())
+        self.plan_bank_k = k
+
     @property
     def generator(self):
         """The :class:`~torchrl_lpt.modules.TrajectoryGenerator` the actor steps."""
@@ -222,6 +256,8 @@ class LPTActor(TensorDictModuleBase):
         z0_init = None
         if self.init_chain is not None:
             z0_init = self.init_chain.to(device).expand(n, *self.latent_shape).clone()
+        elif self.bank_z0 is not None:
+            z0_init = nearest_return_starts(self.bank_z0, self.bank_returns, y, self.plan_bank_k).to(device)
         with torch.enable_grad():
             z0 = infer_plan(self.prior, self.return_head, y, self.latent_shape, guidance_weight=self.guidance_weight,
                             n_steps=self.langevin_steps, step_size=self.langevin_step_size, noise=self.langevin_noise,

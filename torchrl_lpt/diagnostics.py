@@ -49,7 +49,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from .langevin import eval_mode, frozen_parameters, infer_plan, langevin_sample
+from .langevin import eval_mode, frozen_parameters, infer_plan, langevin_sample, nearest_return_starts
 
 __all__ = ["PlanDiagnostics", "plan_diagnostics", "diagnose_dataset", "posterior_chains", "action_log_prob_per_step",
            "crop_batch", "unstable_guidance", "main"]
@@ -184,6 +184,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
                      guidance_weight: float | Sequence[float] = 1.0,
                      top: TensorDictBase | None = None, n_chains: int = 2, posterior_steps: int = 30,
                      plan_steps: int = 20, plan_step_size: float | None = None, plan_init: torch.Tensor | None = None,
+                     plan_bank: tuple[torch.Tensor, torch.Tensor] | None = None, plan_bank_k: int = 16,
                      prior_draws: int = 8, seed: int = 0) -> PlanDiagnostics:
     """Measure whether a trained LPT's plan carries information (see the module docstring).
 
@@ -200,6 +201,9 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         n_chains, posterior_steps: posterior chains per trajectory and their length (from noise).
         plan_steps, plan_step_size, plan_init: the planning sampler (``plan_init`` ``[*latent_shape]``,
             e.g. the best training trajectory's chain; default noise).
+        plan_bank, plan_bank_k: ``plan_init="posteriors"``'s starts instead: each plan starts from a bank row
+            drawn among the ``plan_bank_k`` whose returns are nearest its target
+            (:func:`~torchrl_lpt.langevin.nearest_return_starts`); not with ``plan_init``.
         prior_draws: prior plans per top trajectory; the ``*_gain_top*`` figures are against their mean
             log-likelihood.
         seed: seeds every random draw, so two calls on the same model agree.
@@ -217,6 +221,8 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         raise ValueError(f"n_chains must be >= 2 (identifiability compares two chains per trajectory), got {n_chains}")
     if not math.isfinite(float(target_return)):
         raise ValueError(f"target_return must be finite, got {target_return!r}")
+    if plan_init is not None and plan_bank is not None:
+        raise ValueError("plan_diagnostics: give plan_init (one start) or plan_bank (starts near each target), not both")
     g = torch.Generator().manual_seed(seed)
     k = loss.tensor_keys
     step_keys = (k.observation, k.action, k.action_mask, k.mask)
@@ -257,10 +263,13 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     y_top = top.get(k.return_).float().reshape(n_top)
 
     def plan(targets, w):
+        start = None if init is None else init.clone()
+        if plan_bank is not None:
+            start = nearest_return_starts(*plan_bank, targets, plan_bank_k, generator=g)
         with torch.enable_grad():
             return infer_plan(loss.prior, loss.return_head, targets, loss.latent_shape, return_pred_key=k.return_pred,
                               guidance_weight=w, n_steps=plan_steps, step_size=plan_step_size or loss.langevin_step_size,
-                              z0_init=None if init is None else init.clone(), generator=g)
+                              z0_init=start, generator=g)
 
     plans = [plan(torch.full((n_top,), float(target_return)), w) for w in weights]
     matched = [plan(y_top, w) for w in weights]
@@ -308,6 +317,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
 
 def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_traj: int = 128, n_top: int = 32,
                      guidance_weight: float | Sequence[float] = 1.0, plan_init: torch.Tensor | None = None,
+                     plan_bank: tuple[torch.Tensor, torch.Tensor] | None = None, plan_bank_k: int = 16,
                      plan_steps: int = 20,
                      plan_step_size: float | None = None, seed: int = 0) -> PlanDiagnostics:
     """:func:`plan_diagnostics` on ``n_traj`` random trajectories of ``heldout`` (or of ``dataset``, the
@@ -317,14 +327,14 @@ def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_tra
     rows = torch.randperm(len(source), generator=g)[: min(n_traj, len(source))]
     top = torch.argsort(source.returns, descending=True)[: min(n_top, len(source))]
     return plan_diagnostics(loss, source.data[rows], top=source.data[top], target_return=target_return,
-                            guidance_weight=guidance_weight, plan_init=plan_init, plan_steps=plan_steps,
-                            plan_step_size=plan_step_size, seed=seed)
+                            guidance_weight=guidance_weight, plan_init=plan_init, plan_bank=plan_bank,
+                            plan_bank_k=plan_bank_k, plan_steps=plan_steps, plan_step_size=plan_step_size, seed=seed)
 
 
 def main(argv=None) -> int:
     """``python -m torchrl_lpt.diagnostics CHECKPOINT [--dataset ID] [--heldout ID] [--root DIR] ...``."""
     from .checkpoint import load_checkpoint
-    from .factory import best_chain, resolve_target, training_split
+    from .factory import best_chain, chain_bank, resolve_target, training_split
     from .data import TrajectoryDataset
 
     p = argparse.ArgumentParser(prog="python -m torchrl_lpt.diagnostics",
@@ -336,9 +346,9 @@ def main(argv=None) -> int:
     p.add_argument("--heldout-root", default=None, help="Minari root of --heldout (default: --root)")
     p.add_argument("--target-return", default=None, help="planning target y: a number, 'data_max', 'ref_max', 'env_target'")
     p.add_argument("--guidance-weight", type=float, default=1.0, help="w of the planning target (LPT-EI: > 1)")
-    p.add_argument("--plan-init", choices=("chain", "noise"), default=None,
-                   help="start of the planning chain: the best training trajectory's chain or noise "
-                        "(default: the checkpoint's plan_init)")
+    p.add_argument("--plan-init", choices=("chain", "noise", "posteriors"), default=None,
+                   help="start of the planning chain: the best training trajectory's chain, noise, or the chain of "
+                        "a training trajectory whose return is near the target (default: the checkpoint's plan_init)")
     p.add_argument("--plan-steps", type=int, default=None,
                    help="planning Langevin steps (default: the checkpoint's plan_langevin_steps); 0 with "
                         "--plan-init chain scores the best training trajectory's own chain")
@@ -364,10 +374,12 @@ def main(argv=None) -> int:
         heldout = split_heldout if heldout is None else heldout
         target = resolve_target(args.target_return, cfg, {"return_max": float(dataset.returns.max())},
                                 dataset.ref_scores)
-        chains = state["chains"]
-        init = best_chain(chains, dataset.returns) if (args.plan_init or cfg.plan_init) == "chain" else None
+        chains, plan_init = state["chains"], args.plan_init or cfg.plan_init
+        init = best_chain(chains, dataset.returns) if plan_init == "chain" else None
+        bank = chain_bank(chains, dataset.returns) if plan_init == "posteriors" else None
         d = diagnose_dataset(loss.eval(), dataset, target_return=target, heldout=heldout, n_traj=args.n_traj,
-                             guidance_weight=args.guidance_weight, plan_init=init,
+                             guidance_weight=args.guidance_weight, plan_init=init, plan_bank=bank,
+                             plan_bank_k=cfg.plan_bank_k,
                              plan_steps=cfg.plan_langevin_steps if args.plan_steps is None else args.plan_steps,
                              plan_step_size=args.plan_step_size or cfg.plan_step_size)
     except (FileNotFoundError, KeyError, ValueError) as err:

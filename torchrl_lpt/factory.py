@@ -32,6 +32,8 @@ __all__ = [
     "make_scheduler",
     "resolve_target",
     "best_chain",
+    "chain_bank",
+    "plan_starts",
     "make_actor",
 ]
 
@@ -196,19 +198,41 @@ def best_chain(chains: dict, returns: torch.Tensor) -> torch.Tensor | None:
     return chains["z0_chain"][int(masked.argmax())].clone()
 
 
+def chain_bank(chains: dict, returns: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(z0 [M, *latent_shape], returns [M])``: the stored chains of the trajectories that have one, with
+    their returns -- the ``plan_bank`` of ``plan_init="posteriors"``; None when no chain is stored yet."""
+    valid = chains["z0_chain_valid"].bool().reshape(-1)
+    if tuple(returns.shape) != (len(valid),):
+        raise ValueError(f"chain_bank: {len(valid)} chains but returns of shape {tuple(returns.shape)}")
+    if not valid.any():
+        return None
+    return chains["z0_chain"][valid].clone(), returns[valid].float().clone()
+
+
+def plan_starts(cfg: LPTConfig, chains: dict, returns: torch.Tensor) -> dict:
+    """Where ``cfg.plan_init`` starts the plans, from the training chains: ``{"init_chain": ..., "plan_bank": ...}``
+    (the one ``plan_init`` uses, the other None), for :func:`make_actor` and (as ``plan_init=``, ``plan_bank=``)
+    :func:`~torchrl_lpt.diagnostics.diagnose_dataset`."""
+    return {"init_chain": best_chain(chains, returns) if cfg.plan_init == "chain" else None,
+            "plan_bank": chain_bank(chains, returns) if cfg.plan_init == "posteriors" else None}
+
+
 def make_actor(loss: LPTLoss, cfg: LPTConfig, *, target_return: float, guidance_weight: float | None = None,
-               init_chain: torch.Tensor | None = None, plan_init: str | None = None) -> LPTActor:
+               init_chain: torch.Tensor | None = None, plan_bank: tuple[torch.Tensor, torch.Tensor] | None = None,
+               plan_init: str | None = None) -> LPTActor:
     """An eval-mode :class:`LPTActor` sharing the loss module's prior, generator and return head.
 
-    ``plan_init="chain"`` without an ``init_chain`` falls back to noise.
+    ``plan_init="chain"`` without an ``init_chain`` and ``"posteriors"`` without a ``plan_bank``
+    (:func:`chain_bank`) fall back to noise: before any chain is stored, e.g. an evaluation at step 0.
     """
     plan_init = plan_init or cfg.plan_init
-    if plan_init == "chain" and init_chain is None:
+    if (plan_init == "chain" and init_chain is None) or (plan_init == "posteriors" and plan_bank is None):
         plan_init = "noise"
     actor = LPTActor(
         loss.prior, loss.trajectory_generator, loss.return_head, target_return=target_return,
         guidance_weight=cfg.guidance_weight if guidance_weight is None else guidance_weight,
         langevin_steps=cfg.plan_langevin_steps, langevin_step_size=cfg.plan_step_size,
         plan_init=plan_init, init_chain=init_chain if plan_init == "chain" else None,
+        plan_bank=plan_bank if plan_init == "posteriors" else None, plan_bank_k=cfg.plan_bank_k,
     )
     return actor.eval()

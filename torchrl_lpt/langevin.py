@@ -33,7 +33,7 @@ from tensordict.utils import NestedKey
 from .modules.wiring import find_part, output_key, single_in_key
 
 __all__ = ["langevin_sample", "LangevinResult", "standard_normal_log_prob", "plan_log_prob", "infer_plan",
-           "check_plan_target", "MAX_TARGET_SCALES", "OFFICIAL_LANGEVIN_STEP", "PLAN_LANGEVIN_STEPS"]
+           "check_plan_target", "nearest_return_starts", "MAX_TARGET_SCALES", "OFFICIAL_LANGEVIN_STEP", "PLAN_LANGEVIN_STEPS"]
 
 OFFICIAL_LANGEVIN_STEP = 0.3**2 / 2  # the tables' 0.3 in the official parametrisation: s = 0.045
 PLAN_LANGEVIN_STEPS = 20  # Algorithm 2's N (official code)
@@ -199,6 +199,30 @@ def check_plan_target(y, return_loc: float = 0.0, return_scale: float = 1.0) -> 
             f"[{lo:g}, {hi:g}]. Aim near the data's best returns, and plan with guidance_weight > 1 (LPT-EI) "
             "to exploit."
         )
+
+
+def nearest_return_starts(bank: torch.Tensor, bank_returns: torch.Tensor, y: torch.Tensor, k: int, *,
+                          generator: torch.Generator | None = None) -> torch.Tensor:
+    """Plan starts ``[n, *latent_shape]`` for targets ``y`` ``[n]``: each a ``bank`` row drawn at random among the
+    ``k`` whose ``bank_returns`` are nearest its target (all of them when the bank holds fewer).
+
+    With a bank of posterior ``z0``'s of training trajectories (e.g. their persistent chains,
+    :func:`~torchrl_lpt.factory.chain_bank`), a draw is a Monte-Carlo sample of
+    ``p(z0 | y) = E_{tau ~ p(tau | y)}[p(z0 | tau, y)]`` from the data: it lies where the generator was
+    trained, which the Langevin chain on ``p(z0) p(y | z)^w`` need not reach (docs/example.md).
+    """
+    if bank.ndim < 2 or len(bank) == 0:
+        raise ValueError(f"bank must be [M >= 1, *latent_shape], got {tuple(bank.shape)}")
+    if tuple(bank_returns.shape) != (len(bank),):
+        raise ValueError(f"bank_returns must be [{len(bank)}] (one return per bank row), got {tuple(bank_returns.shape)}")
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    y = torch.as_tensor(y, dtype=torch.float32).reshape(-1).to(bank_returns.device)
+    k = min(int(k), len(bank))
+    distance = (bank_returns.float()[None, :] - y[:, None]).abs()  # [n, M]
+    nearest = distance.topk(k, dim=1, largest=False).indices  # [n, k]
+    pick = torch.randint(k, (len(y), 1), generator=generator)  # on the CPU, as a CPU generator
+    return bank[nearest.gather(1, pick.to(nearest.device)).squeeze(1)].clone()
 
 
 def infer_plan(

@@ -13,7 +13,8 @@ LATENT = (2, 8)
 def make_actor(K=4, **kw):
     gen = make_trajectory_generator(3, 1, latent_shape=LATENT, context_length=K, hidden=16, n_layers=2, n_heads=2,
                                     max_timestep=64, action_low=-2.0, action_high=2.0)
-    return LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, langevin_steps=5, **kw).eval()
+    kw.setdefault("langevin_steps", 5)
+    return LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, **kw).eval()
 
 
 def pendulum_envs(n, actor):
@@ -82,3 +83,44 @@ def test_discrete_actor_respects_action_mask():
     out = actor(TensorDict({"observation": torch.randn(2, 3), "is_init": torch.ones(2, 1, dtype=torch.bool),
                             "action_mask": mask}, [2]))
     assert torch.equal(out["action"].bool(), mask)
+
+
+def test_posteriors_plan_starts_at_a_bank_row_near_each_envs_target():
+    """plan_init='posteriors': each env's plan is drawn among the k bank rows whose returns are nearest its target."""
+    bank = torch.arange(6.0)[:, None, None].expand(6, *LATENT).clone()  # row i is all i: which row is readable
+    returns = torch.tensor([0.0, 10.0, 20.0, 30.0, 40.0, 50.0])
+    actor = make_actor(plan_init="posteriors", plan_bank=(bank, returns), plan_bank_k=2, langevin_steps=0)
+    N = 200
+    td = TensorDict({"observation": torch.randn(N, 3), "is_init": torch.ones(N, 1, dtype=torch.bool),
+                     "target_return": torch.tensor([[48.0], [1.0]]).repeat(N // 2, 1)}, [N])
+    torch.manual_seed(0)
+    z0 = actor(td)["next", "lpt_z0"]
+    rows = z0[:, 0, 0]
+    assert torch.equal(z0, rows[:, None, None].expand_as(z0))  # a bank row, unchanged (0 steps)
+    high, low = set(rows[0::2].tolist()), set(rows[1::2].tolist())
+    assert high == {4.0, 5.0} and low == {0.0, 1.0}  # the 2 nearest of each target, both drawn
+    # with Langevin steps the draw is where the paper's chain starts: a different plan, near the start
+    actor.langevin_steps = 3
+    torch.manual_seed(0)
+    moved = actor(td)["next", "lpt_z0"]
+    assert not torch.equal(moved, z0) and (moved - z0).abs().mean() < 1.0
+    # the bank is part of the actor's state
+    assert torch.equal(actor.state_dict()["bank_returns"], returns)
+
+
+def test_posteriors_plan_init_refuses_a_bad_bank():
+    bank, returns = torch.randn(3, *LATENT), torch.tensor([1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="needs plan_bank"):
+        make_actor(plan_init="posteriors")
+    with pytest.raises(ValueError, match="must be \\[M >= 1"):
+        make_actor(plan_init="posteriors", plan_bank=(bank[:, 0], returns))
+    with pytest.raises(ValueError, match="returns must be \\[3\\]"):
+        make_actor(plan_init="posteriors", plan_bank=(bank, returns[:2]))
+    with pytest.raises(ValueError, match="returns must be"):
+        make_actor(plan_init="posteriors", plan_bank=(bank, torch.tensor([1.0, float("nan"), 3.0])))
+    with pytest.raises(ValueError, match="plan_bank_k must be"):
+        make_actor(plan_init="posteriors", plan_bank=(bank, returns), plan_bank_k=0)
+    with pytest.raises(ValueError, match="with plan_init='posteriors' only"):
+        make_actor(plan_init="noise", plan_bank=(bank, returns))
+    with pytest.raises(ValueError, match="'noise', 'chain' or 'posteriors'"):
+        make_actor(plan_init="bank")

@@ -114,3 +114,25 @@ def test_a_diverging_plan_is_a_clear_error():
     prior, head = make_prior(latent, "mlp"), make_return_head(latent, hidden=16).module
     with pytest.raises(FloatingPointError, match="planning diverged.*lower the step size"):
         infer_plan(prior, head, torch.zeros(2), latent, n_steps=50, step_size=1e30)
+
+
+def test_nearest_return_starts_draws_among_the_k_nearest_returns():
+    from torchrl_lpt.langevin import nearest_return_starts
+
+    bank = torch.arange(5.0)[:, None].repeat(1, 3)  # row i is all i
+    returns = torch.tensor([5.0, -1.0, 2.0, 9.0, 3.0])
+    g = torch.Generator().manual_seed(0)
+    y = torch.tensor([2.4] * 300 + [100.0] * 300)
+    rows = nearest_return_starts(bank, returns, y, 2, generator=g)[:, 0]
+    # |returns - 2.4| ranks rows 2 (0.4) and 4 (0.6) first; for 100 the two largest returns, rows 3 and 0
+    assert set(rows[:300].tolist()) == {2.0, 4.0} and set(rows[300:].tolist()) == {3.0, 0.0}
+    assert 100 < (rows[:300] == 2.0).sum() < 200  # drawn at random among them, not always the nearest
+    # k above the bank's size: every row; the same generator seed: the same draws
+    everything = nearest_return_starts(bank, returns, torch.zeros(400), 10, generator=torch.Generator().manual_seed(1))
+    assert set(everything[:, 0].tolist()) == set(range(5))
+    again = nearest_return_starts(bank, returns, torch.zeros(400), 10, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(everything, again)
+    for bad, match in (((bank, returns[:3], y, 2), "bank_returns must be"), ((bank, returns, y, 0), "k must be"),
+                       ((bank[:0], returns[:0], y, 1), "bank must be")):
+        with pytest.raises(ValueError, match=match):
+            nearest_return_starts(*bad)

@@ -153,3 +153,31 @@ def test_guidance_that_moves_the_plans_away_from_the_target_is_named():
         unstable_guidance(plain, replace(away, target_return=10.0), 8.7)
     with pytest.raises(ValueError, match="return_std must be >= 0"):
         unstable_guidance(plain, away, float("nan"))
+
+
+def test_plans_from_a_bank_of_posteriors_are_the_posteriors_near_the_target():
+    """plan_bank (plan_init='posteriors'): a plan for y is a posterior of a trajectory whose return is near y."""
+    from torchrl_lpt.diagnostics import posterior_chains
+
+    torch.manual_seed(0)
+    loss = trained(make_loss(latent_init="default"))
+    train = two_mode_dataset(32)
+    z0, _, _ = posterior_chains(loss, train.exclude("z0_chain", "z0_chain_valid"), n_chains=1, n_steps=30,
+                                generator=torch.Generator().manual_seed(0))
+    bank = (z0[0].detach(), train["return"])
+    held = two_mode_dataset(32)
+    kw = dict(posterior_steps=30, plan_steps=0, plan_bank=bank, plan_bank_k=8)
+    high = plan_diagnostics(loss, held, target_return=1.0, **kw)
+    # the 8 nearest y = 1 are mode-A posteriors: the top trajectories (mode A) as likely as under their own
+    assert high.plan_gain_top > 0.5 * high.posterior_gain_top > 0, high
+    low = plan_diagnostics(loss, held, target_return=0.0, **kw)
+    assert low.plan_gain_top < 0 < low.posterior_gain_top, low  # mode-B posteriors: the other behaviour
+    # the draws follow the bank's returns: labelled the other way round, y = 1 draws mode-B posteriors
+    swapped = plan_diagnostics(loss, held, target_return=1.0, **(kw | dict(plan_bank=(bank[0], 1 - bank[1]))))
+    assert swapped.plan_gain_top < 0, swapped
+    # k = 1 and no step: the plan is the bank row whose return is nearest the target
+    one = plan_diagnostics(loss, held, target_return=1.0, **(kw | dict(plan_bank_k=1)))
+    nearest = bank[0][(bank[1] - 1.0).abs().argmin()]
+    assert one.plan_z0_norm == pytest.approx(float(nearest.flatten().norm()), rel=1e-5)
+    with pytest.raises(ValueError, match="not both"):
+        plan_diagnostics(loss, held, target_return=1.0, plan_init=nearest, **kw)

@@ -106,6 +106,45 @@ def test_diagnostics_cli_plans_from_the_chain_or_from_noise(smoke, capsys):
     assert "invalid choice: 'best'" in capsys.readouterr().err
 
 
+def test_plan_init_posteriors_plans_from_the_stored_chains_near_the_target(smoke, tmp_path, monkeypatch, capsys):
+    """``plan_init=posteriors``: the example hands the actors and the diagnostics the bank of stored chains; the
+    diagnostics CLI's ``--plan-init posteriors`` with no step plans a chain of a trajectory near the target."""
+    from torchrl_lpt.data import TrajectoryDataset
+    from torchrl_lpt.diagnostics import main as diagnose
+    from torchrl_lpt.factory import chain_bank, training_split
+
+    root, out, _ = smoke
+    path = out / "seed0" / "checkpoint.pt"
+    state = torch.load(path, weights_only=False)
+    train, _ = training_split(TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root)),
+                              int(state["spec"]["n_traj"]))
+    bank = chain_bank(state["chains"], train.returns)
+    k = state["config"]["plan_bank_k"]
+    assert diagnose([str(path), "--root", str(root), "--n-traj", "4", "--json", "--plan-init", "posteriors",
+                     "--plan-steps", "0"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    nearest = torch.argsort((bank[1] - figures["target_return"]).abs())[:k]
+    norms = bank[0][nearest].flatten(1).norm(dim=-1)
+    assert float(norms.min()) - 1e-4 <= figures["plan_z0_norm"] <= float(norms.max()) + 1e-4
+    # the example, trained with plan_init=posteriors: every actor gets the stored chains as its bank
+    made = []
+    real = example.make_actor
+
+    def spy(*args, **kw):
+        made.append(kw)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(example, "make_actor", spy)
+    with contextlib.redirect_stdout(io.StringIO()):
+        result = example.main(no_baselines(tiny_args(root, tmp_path / "run", "plan_init=posteriors", "plan_bank_k=3")))
+    final = made[-1]
+    assert final["init_chain"] is None and final["plan_bank"] is not None
+    chains = torch.load(tmp_path / "run" / "seed0" / "checkpoint.pt", weights_only=False)["chains"]
+    valid = chains["z0_chain_valid"].bool()
+    assert torch.equal(final["plan_bank"][0], chains["z0_chain"][valid])
+    assert set(result["per_seed"][0]["scores"]) >= {"LPT", "LPT-EI"}
+
+
 def test_diagnostics_cli_sets_the_planning_sampler(smoke, capsys):
     from torchrl_lpt.data import TrajectoryDataset
     from torchrl_lpt.diagnostics import main as diagnose
@@ -471,12 +510,17 @@ def test_posterior_plans_play_the_posteriors_of_the_trajectories_nearest_each_ta
     # sweep_contrast reads the rows (no weight, like DT's) and pairs the two targets by episode
     res = contrast.contrast([tmp_path / "post.json"], ("data_max", 1.0), ("0", 1.0))
     assert res["policy"] == "lpt-posteriors" and len(res["per_seed"]) == 1
-    # each plan the actor draws is one of its bank's posteriors, unchanged (no Langevin step)
-    bank, _ = plans.posterior_bank(loss.eval(), train, float(max(returns)), 3)
-    actor = plans.PosteriorBankActor(loss.prior, loss.trajectory_generator, loss.return_head,
-                                     target_return=max(returns), bank=bank).eval()
-    z0, _ = actor.plan(6)
-    assert all(any(torch.equal(row, b) for b in actor.bank) for row in z0)
-    with pytest.raises(ValueError, match="bank must be"):
-        plans.PosteriorBankActor(loss.prior, loss.trajectory_generator, loss.return_head, target_return=0.0,
-                                 bank=bank[:, 0])
+    # the fresh bank: posteriors of those k trajectories (30 steps from noise, the final model)
+    bank, bank_returns = plans.posterior_bank(loss.eval(), train, float(max(returns)), 3)
+    assert bank.shape == (3, *loss.latent_shape) and sorted(bank_returns.tolist()) == pytest.approx(returns[-3:])
+    # --bank chains: the product's plan_init='posteriors' (the stored chains), the same nearest returns
+    plans.main([str(path), "--root", str(root), "--targets", "data_max", "--k", "3", "--episodes", "2",
+                "--bank", "chains", "--plan-steps", "2", "--out", str(tmp_path / "chains.json")])
+    stored = json.loads((tmp_path / "chains.json").read_text())
+    assert stored["bank"] == "chains" and stored["plan_steps"] == 2
+    valid = state["chains"]["z0_chain_valid"].bool()
+    top3 = sorted(train.returns[valid].float().tolist())[-3:]
+    assert sorted(stored["rows"][0]["bank_returns"]) == pytest.approx(top3)
+    with pytest.raises(SystemExit):
+        plans.main([str(path), "--root", str(root), "--plan-steps", "-1"])
+    assert "--plan-steps must be >= 0" in capsys.readouterr().err
