@@ -267,7 +267,8 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
                    max_steps=max_steps, parallel=args.parallel)
 
     def periodic_eval(step, loss, chains):
-        starts = plan_starts(cfg, chains, dataset.returns)  # cfg.plan_init's: the best chain, or the chain bank
+        # cfg.plan_init's start: the best chain, or the posteriors of the trajectories near the target
+        starts = plan_starts(cfg, chains, dataset.returns, loss=loss, dataset=dataset, targets=[target])
         actor = make_actor(loss, cfg, target_return=target, **starts)
         metrics = evaluate(actor, make_env, seed=10_000 + seed, **eval_kw).summary()
         # the plan diagnostics as training goes (logged as diag/*): is the posterior collapsing?
@@ -293,7 +294,7 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
     train_time = result.wall_time  # summed over the runs a resumed one continues
     if not main_rank:
         return None
-    starts = plan_starts(cfg, result.chains(), dataset.returns)
+    starts = plan_starts(cfg, result.chains(), dataset.returns, loss=result.loss, dataset=dataset, targets=[target])
     # does the plan carry information? (posterior collapse check, torchrl_lpt.diagnostics)
     # (one set of posterior chains, one plan per guidance weight: LPT's and LPT-EI's)
     diagnostics = dict(zip(("LPT", "LPT-EI"), diagnose_dataset(

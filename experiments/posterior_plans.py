@@ -32,20 +32,8 @@ from target_sweep import example_env_factory  # noqa: E402  (the example's env, 
 from torchrl_lpt.actor import LPTActor  # noqa: E402
 from torchrl_lpt.checkpoint import load_checkpoint  # noqa: E402
 from torchrl_lpt.data import TrajectoryDataset  # noqa: E402
-from torchrl_lpt.diagnostics import crop_batch, posterior_chains  # noqa: E402
 from torchrl_lpt.eval import evaluate  # noqa: E402
-from torchrl_lpt.factory import chain_bank, resolve_target, training_split  # noqa: E402
-
-
-def posterior_bank(loss, data: TrajectoryDataset, y: float, k: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Fresh posterior ``z0`` ``[k, *latent_shape]`` of the ``k`` trajectories of ``data`` whose returns are nearest
-    ``y``, and those returns."""
-    rows = torch.argsort((data.returns.float() - y).abs())[:k]
-    keys = loss.tensor_keys
-    batch = crop_batch(data.data[rows].exclude(keys.chain, keys.chain_valid), keys.mask,
-                       (keys.observation, keys.action, keys.action_mask, keys.mask))
-    z0, _, _ = posterior_chains(loss, batch, n_chains=1, n_steps=30, generator=torch.Generator().manual_seed(seed))
-    return z0[0].detach(), data.returns[rows].float()
+from torchrl_lpt.factory import chain_bank, posterior_bank, resolve_target, training_split  # noqa: E402
 
 
 def main(argv=None):

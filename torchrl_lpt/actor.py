@@ -201,7 +201,7 @@ class LPTActor(TensorDictModuleBase):
     def _set_bank(self, plan_bank, k: int) -> None:
         if plan_bank is None or len(plan_bank) != 2:
             raise ValueError("plan_init='posteriors' needs plan_bank=(z0 [M, *latent_shape], returns [M]), e.g. "
-                             "torchrl_lpt.factory.chain_bank(chains, dataset.returns)")
+                             "torchrl_lpt.factory.posterior_bank(loss, dataset, [y]) or chain_bank(chains, dataset.returns)")
         z0, returns = (torch.as_tensor(t) for t in plan_bank)
         if z0.ndim != 1 + len(self.latent_shape) or tuple(z0.shape[1:]) != self.latent_shape or len(z0) == 0:
             raise ValueError(f"plan_bank's z0 must be [M >= 1, *{self.latent_shape}], got {tuple(z0.shape)}")

@@ -79,9 +79,13 @@ class LPTConfig:
             is sharp in ``z`` (``return_scale="std"`` with a small ``return_sigma``) can make the official step
             overshoot at ``w > 1``; a tenth of the step with ten times the steps is stable (docs/example.md).
         plan_init: ``"chain"`` (start from the best training trajectory's chain, as the
-            official code), ``"noise"`` (as the paper's text) or ``"posteriors"`` (start from the
-            stored chain of a training trajectory whose return is near the target, one drawn per plan
+            official code), ``"noise"`` (as the paper's text) or ``"posteriors"`` (start from a
+            posterior of a training trajectory whose return is near the target, one drawn per plan
             among the ``plan_bank_k`` nearest: plans on the posteriors' manifold, docs/example.md).
+        plan_bank: the posteriors of ``plan_init="posteriors"``: ``"fresh"`` (inferred with the final
+            model, 30 Langevin steps from noise, for the trajectories near the planning target) or
+            ``"chains"`` (the stored training chains; free, but they moved the behaviour less on
+            maze2d-umaze, docs/example.md).
         plan_bank_k: how many training trajectories ``plan_init="posteriors"`` draws from.
         guidance_weight: ``w`` of plain LPT (1). guidance_weight_ei: ``w`` of LPT-EI.
         max_episode_steps: evaluation horizon; None: the env's own.
@@ -128,6 +132,7 @@ class LPTConfig:
     plan_langevin_steps: int = PLAN_LANGEVIN_STEPS
     plan_step_size: float = OFFICIAL_LANGEVIN_STEP
     plan_init: str = "chain"
+    plan_bank: str = "fresh"
     plan_bank_k: int = 16
     guidance_weight: float = 1.0
     guidance_weight_ei: float = 3.0
@@ -172,6 +177,7 @@ class LPTConfig:
             ("plan_langevin_steps", self.plan_langevin_steps >= 0, ">= 0"),
             ("plan_step_size", self.plan_step_size > 0, "> 0"),
             ("plan_init", self.plan_init in ("chain", "noise", "posteriors"), "'chain', 'noise' or 'posteriors'"),
+            ("plan_bank", self.plan_bank in ("fresh", "chains"), "'fresh' or 'chains'"),
             ("plan_bank_k", isinstance(self.plan_bank_k, int) and self.plan_bank_k >= 1, "an int >= 1"),
             ("guidance_weight", 0 <= self.guidance_weight < float("inf"), "a finite number >= 0"),
             ("guidance_weight_ei", 0 <= self.guidance_weight_ei < float("inf"), "a finite number >= 0"),

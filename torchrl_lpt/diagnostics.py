@@ -49,7 +49,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from .langevin import eval_mode, frozen_parameters, infer_plan, langevin_sample, nearest_return_starts
+from .langevin import crop_batch, infer_plan, nearest_return_starts, posterior_chains  # noqa: F401 (re-exported)
 
 __all__ = ["PlanDiagnostics", "plan_diagnostics", "diagnose_dataset", "posterior_chains", "action_log_prob_per_step",
            "crop_batch", "unstable_guidance", "main"]
@@ -122,23 +122,6 @@ def unstable_guidance(plain: PlanDiagnostics, guided: PlanDiagnostics, return_st
             f"steps, e.g. plan_step_size=<a tenth> plan_langevin_steps=<10x> (docs/example.md)")
 
 
-def crop_batch(batch: TensorDictBase, mask_key="mask", step_keys=None) -> TensorDictBase:
-    """A shallow copy of a padded batch of trajectories ``[B, H_max, ...]`` cut to its longest one.
-
-    ``step_keys`` (keys with a time dim 1; nested keys fine) defaults to the contract's
-    :data:`~torchrl_lpt.data.sampling.STEP_KEYS`.
-    """
-    from .data.sampling import STEP_KEYS
-
-    longest = int(batch.get(mask_key).sum(-1).max())
-    out = batch.clone(False)
-    present = set(out.keys(True))
-    for key in STEP_KEYS if step_keys is None else step_keys:
-        if key in present:
-            out.set(key, out.get(key)[:, :longest])
-    return out
-
-
 def action_log_prob_per_step(loss, batch: TensorDictBase, z: torch.Tensor,
                              steps: torch.Tensor | None = None) -> torch.Tensor:
     """``sum_t log p_beta(a_t | ..., z) / n_t`` over the valid steps (or ``steps`` ``[B, T]`` bool), ``[B]``.
@@ -154,30 +137,6 @@ def action_log_prob_per_step(loss, batch: TensorDictBase, z: torch.Tensor,
 def _z(loss, z0: torch.Tensor) -> torch.Tensor:
     with torch.no_grad():
         return loss.latent(z0)
-
-
-def posterior_chains(loss, batch: TensorDictBase, *, n_chains: int = 2, n_steps: int = 30,
-                     step_size: float | None = None, generator: torch.Generator | None = None):
-    """``n_chains`` independent Langevin chains on ``p(z0 | tau, y)`` from noise.
-
-    Returns ``(z0 [n_chains, B, *latent_shape], energy_start [B], energy_end [B])``; the
-    energies (``-log p(z0 | tau, y)`` up to a constant) are averaged over chains. The
-    modules run in eval mode with frozen parameters, as in :meth:`LPTLoss.sample_posterior`.
-    """
-    B = batch.batch_size[0]
-    step_size = loss.langevin_step_size if step_size is None else step_size
-    modules = (loss.prior, loss.trajectory_generator, loss.return_head)
-    z0s, e0, e1 = [], 0.0, 0.0
-    with eval_mode(*modules), frozen_parameters(*modules):
-        target = loss.log_posterior(batch)
-        for _ in range(n_chains):
-            init = torch.randn((B, *loss.latent_shape), generator=generator)
-            res = langevin_sample(target, init, n_steps=n_steps, step_size=step_size,
-                                  grad_clip=loss.langevin_grad_clip, generator=generator, final_log_prob=True)
-            z0s.append(res.z0)
-            e0 = e0 - res.log_prob_init / n_chains
-            e1 = e1 - res.log_prob_final / n_chains
-    return torch.stack(z0s), e0, e1
 
 
 def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float,
@@ -334,7 +293,9 @@ def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_tra
 def main(argv=None) -> int:
     """``python -m torchrl_lpt.diagnostics CHECKPOINT [--dataset ID] [--heldout ID] [--root DIR] ...``."""
     from .checkpoint import load_checkpoint
-    from .factory import best_chain, chain_bank, resolve_target, training_split
+    from dataclasses import replace
+
+    from .factory import plan_starts, resolve_target, training_split
     from .data import TrajectoryDataset
 
     p = argparse.ArgumentParser(prog="python -m torchrl_lpt.diagnostics",
@@ -349,6 +310,9 @@ def main(argv=None) -> int:
     p.add_argument("--plan-init", choices=("chain", "noise", "posteriors"), default=None,
                    help="start of the planning chain: the best training trajectory's chain, noise, or the chain of "
                         "a training trajectory whose return is near the target (default: the checkpoint's plan_init)")
+    p.add_argument("--plan-bank", choices=("fresh", "chains"), default=None,
+                   help="with --plan-init posteriors: fresh posteriors of the trajectories near the target, or their "
+                        "stored chains (default: the checkpoint's plan_bank)")
     p.add_argument("--plan-steps", type=int, default=None,
                    help="planning Langevin steps (default: the checkpoint's plan_langevin_steps); 0 with "
                         "--plan-init chain scores the best training trajectory's own chain")
@@ -374,12 +338,11 @@ def main(argv=None) -> int:
         heldout = split_heldout if heldout is None else heldout
         target = resolve_target(args.target_return, cfg, {"return_max": float(dataset.returns.max())},
                                 dataset.ref_scores)
-        chains, plan_init = state["chains"], args.plan_init or cfg.plan_init
-        init = best_chain(chains, dataset.returns) if plan_init == "chain" else None
-        bank = chain_bank(chains, dataset.returns) if plan_init == "posteriors" else None
-        d = diagnose_dataset(loss.eval(), dataset, target_return=target, heldout=heldout, n_traj=args.n_traj,
-                             guidance_weight=args.guidance_weight, plan_init=init, plan_bank=bank,
-                             plan_bank_k=cfg.plan_bank_k,
+        cfg = replace(cfg, plan_init=args.plan_init or cfg.plan_init, plan_bank=args.plan_bank or cfg.plan_bank)
+        starts = plan_starts(cfg, state["chains"], dataset.returns, loss=loss.eval(), dataset=dataset, targets=[target])
+        d = diagnose_dataset(loss, dataset, target_return=target, heldout=heldout, n_traj=args.n_traj,
+                             guidance_weight=args.guidance_weight, plan_init=starts["init_chain"],
+                             plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k,
                              plan_steps=cfg.plan_langevin_steps if args.plan_steps is None else args.plan_steps,
                              plan_step_size=args.plan_step_size or cfg.plan_step_size)
     except (FileNotFoundError, KeyError, ValueError) as err:

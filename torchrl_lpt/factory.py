@@ -19,6 +19,7 @@ from torch import nn
 
 from .actor import LPTActor
 from .config import LPTConfig
+from .langevin import crop_batch, posterior_chains
 from .modules import make_prior, make_return_head, make_trajectory_generator
 from .objectives import LPTLoss
 
@@ -33,6 +34,7 @@ __all__ = [
     "resolve_target",
     "best_chain",
     "chain_bank",
+    "posterior_bank",
     "plan_starts",
     "make_actor",
 ]
@@ -209,12 +211,45 @@ def chain_bank(chains: dict, returns: torch.Tensor) -> tuple[torch.Tensor, torch
     return chains["z0_chain"][valid].clone(), returns[valid].float().clone()
 
 
-def plan_starts(cfg: LPTConfig, chains: dict, returns: torch.Tensor) -> dict:
-    """Where ``cfg.plan_init`` starts the plans, from the training chains: ``{"init_chain": ..., "plan_bank": ...}``
-    (the one ``plan_init`` uses, the other None), for :func:`make_actor` and (as ``plan_init=``, ``plan_bank=``)
-    :func:`~torchrl_lpt.diagnostics.diagnose_dataset`."""
-    return {"init_chain": best_chain(chains, returns) if cfg.plan_init == "chain" else None,
-            "plan_bank": chain_bank(chains, returns) if cfg.plan_init == "posteriors" else None}
+def posterior_bank(loss: LPTLoss, dataset, targets, k: int = 16, *, n_steps: int = 30,
+                   seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(z0 [M, *latent_shape], returns [M])``: fresh posteriors ``z0 ~ p(z0 | tau, y_tau)`` (``n_steps`` Langevin
+    steps from noise, the modules as they are now) of the ``k`` trajectories of ``dataset`` whose returns are
+    nearest each of ``targets`` (the union, ``M <= k * len(targets)``) -- the ``plan_bank`` of
+    ``plan_init="posteriors"`` with ``plan_bank="fresh"``."""
+    targets = torch.as_tensor(targets, dtype=torch.float32).reshape(-1)
+    if len(targets) == 0 or not torch.isfinite(targets).all():
+        raise ValueError(f"posterior_bank: targets must be finite numbers, at least one, got {targets.tolist()}")
+    if k < 1 or n_steps < 1:
+        raise ValueError(f"posterior_bank: k and n_steps must be >= 1, got {k} and {n_steps}")
+    returns = dataset.returns.float()
+    rows = []  # nearest first, target by target, each trajectory once
+    for y in targets.tolist():
+        rows += [r for r in torch.argsort((returns - y).abs())[:k].tolist() if r not in rows]
+    rows = torch.tensor(rows)
+    keys = loss.tensor_keys
+    batch = crop_batch(dataset.data[rows].exclude(keys.chain, keys.chain_valid), keys.mask,
+                       (keys.observation, keys.action, keys.action_mask, keys.mask))
+    z0, _, _ = posterior_chains(loss, batch, n_chains=1, n_steps=n_steps, generator=torch.Generator().manual_seed(seed))
+    return z0[0].detach(), returns[rows].clone()
+
+
+def plan_starts(cfg: LPTConfig, chains: dict, returns: torch.Tensor, *, loss: LPTLoss | None = None,
+                dataset=None, targets=None) -> dict:
+    """Where ``cfg.plan_init`` starts the plans: ``{"init_chain": ..., "plan_bank": ...}`` (the one ``plan_init``
+    uses, the other None), for :func:`make_actor` and (as ``plan_init=``, ``plan_bank=``)
+    :func:`~torchrl_lpt.diagnostics.diagnose_dataset`. ``plan_init="chain"``: the best training trajectory's chain;
+    ``"posteriors"``: the bank of ``cfg.plan_bank`` -- ``"fresh"`` (:func:`posterior_bank` of the training
+    ``dataset`` for ``targets``, with ``loss``) or ``"chains"`` (:func:`chain_bank`)."""
+    bank = None
+    if cfg.plan_init == "posteriors" and cfg.plan_bank == "chains":
+        bank = chain_bank(chains, returns)
+    elif cfg.plan_init == "posteriors":
+        if loss is None or dataset is None or targets is None:
+            raise ValueError("plan_starts: plan_bank='fresh' infers the posteriors of the trajectories near the "
+                             "targets: pass loss=, dataset= (the training data) and targets=")
+        bank = posterior_bank(loss, dataset, targets, cfg.plan_bank_k)
+    return {"init_chain": best_chain(chains, returns) if cfg.plan_init == "chain" else None, "plan_bank": bank}
 
 
 def make_actor(loss: LPTLoss, cfg: LPTConfig, *, target_return: float, guidance_weight: float | None = None,

@@ -26,14 +26,14 @@ from dataclasses import dataclass
 from typing import Callable, Iterator
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 from .modules.wiring import find_part, output_key, single_in_key
 
 __all__ = ["langevin_sample", "LangevinResult", "standard_normal_log_prob", "plan_log_prob", "infer_plan",
-           "check_plan_target", "nearest_return_starts", "MAX_TARGET_SCALES", "OFFICIAL_LANGEVIN_STEP", "PLAN_LANGEVIN_STEPS"]
+           "check_plan_target", "nearest_return_starts", "posterior_chains", "crop_batch", "MAX_TARGET_SCALES", "OFFICIAL_LANGEVIN_STEP", "PLAN_LANGEVIN_STEPS"]
 
 OFFICIAL_LANGEVIN_STEP = 0.3**2 / 2  # the tables' 0.3 in the official parametrisation: s = 0.045
 PLAN_LANGEVIN_STEPS = 20  # Algorithm 2's N (official code)
@@ -274,3 +274,44 @@ def infer_plan(
             f"(w={guidance_weight:g}); lower the step size (plan_step_size) or the number of steps"
         )
     return z0
+
+
+def crop_batch(batch: TensorDictBase, mask_key="mask", step_keys=None) -> TensorDictBase:
+    """A shallow copy of a padded batch of trajectories ``[B, H_max, ...]`` cut to its longest one.
+
+    ``step_keys`` (keys with a time dim 1; nested keys fine) defaults to the contract's
+    :data:`~torchrl_lpt.data.sampling.STEP_KEYS`.
+    """
+    from .data.sampling import STEP_KEYS
+
+    longest = int(batch.get(mask_key).sum(-1).max())
+    out = batch.clone(False)
+    present = set(out.keys(True))
+    for key in STEP_KEYS if step_keys is None else step_keys:
+        if key in present:
+            out.set(key, out.get(key)[:, :longest])
+    return out
+
+
+def posterior_chains(loss, batch: TensorDictBase, *, n_chains: int = 2, n_steps: int = 30,
+                     step_size: float | None = None, generator: torch.Generator | None = None):
+    """``n_chains`` independent Langevin chains on ``p(z0 | tau, y)`` from noise.
+
+    Returns ``(z0 [n_chains, B, *latent_shape], energy_start [B], energy_end [B])``; the
+    energies (``-log p(z0 | tau, y)`` up to a constant) are averaged over chains. The
+    modules run in eval mode with frozen parameters, as in :meth:`LPTLoss.sample_posterior`.
+    """
+    B = batch.batch_size[0]
+    step_size = loss.langevin_step_size if step_size is None else step_size
+    modules = (loss.prior, loss.trajectory_generator, loss.return_head)
+    z0s, e0, e1 = [], 0.0, 0.0
+    with eval_mode(*modules), frozen_parameters(*modules):
+        target = loss.log_posterior(batch)
+        for _ in range(n_chains):
+            init = torch.randn((B, *loss.latent_shape), generator=generator)
+            res = langevin_sample(target, init, n_steps=n_steps, step_size=step_size,
+                                  grad_clip=loss.langevin_grad_clip, generator=generator, final_log_prob=True)
+            z0s.append(res.z0)
+            e0 = e0 - res.log_prob_init / n_chains
+            e1 = e1 - res.log_prob_final / n_chains
+    return torch.stack(z0s), e0, e1

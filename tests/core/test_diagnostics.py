@@ -181,3 +181,31 @@ def test_plans_from_a_bank_of_posteriors_are_the_posteriors_near_the_target():
     assert one.plan_z0_norm == pytest.approx(float(nearest.flatten().norm()), rel=1e-5)
     with pytest.raises(ValueError, match="not both"):
         plan_diagnostics(loss, held, target_return=1.0, plan_init=nearest, **kw)
+
+
+def test_posterior_bank_holds_fresh_posteriors_of_the_trajectories_nearest_each_target():
+    from torchrl_lpt.data import TrajectoryDataset
+    from torchrl_lpt.factory import posterior_bank
+
+    torch.manual_seed(0)
+    loss = trained(make_loss(latent_init="default"))
+    data = two_mode_dataset(16)  # even rows: mode A, return about 1; odd rows: mode B, about 0
+    dataset = TrajectoryDataset(data)
+    z0, returns = posterior_bank(loss, dataset, [0.0, 1.0, 1.01], k=2, n_steps=30)
+    expected = []  # nearest first, target by target, each trajectory once (1.01 shares one with 1.0)
+    for y in (0.0, 1.0, 1.01):
+        expected += [r for r in sorted(range(16), key=lambda i: abs(float(data["return"][i]) - y))[:2] if r not in expected]
+    rows = torch.tensor(expected)
+    assert torch.equal(returns, data["return"][rows]) and z0.shape == (len(rows), *LATENT)
+    assert [r % 2 for r in expected[:4]] == [1, 1, 0, 0] and 4 < len(rows) < 6
+    # they are the trajectories' posteriors: each explains its own actions better than the other mode's does
+    own = action_log_prob_per_step(loss, data[rows], loss.latent(z0).detach())
+    swap = torch.tensor([2, 3, 0, 1])  # a mode-A posterior for the mode-B rows and back
+    other = action_log_prob_per_step(loss, data[rows[:4]], loss.latent(z0[swap]).detach())
+    assert (own[:4] > other + 0.1).all(), (own, other)
+    again, _ = posterior_bank(loss, dataset, [0.0, 1.0, 1.01], k=2, n_steps=30)
+    assert torch.equal(z0, again)  # seeded
+    for bad, match in ((dict(targets=[]), "at least one"), (dict(targets=[float("nan")]), "finite"),
+                       (dict(targets=[1.0], k=0), "k and n_steps must be >= 1")):
+        with pytest.raises(ValueError, match=match):
+            posterior_bank(loss, dataset, **bad)

@@ -106,9 +106,10 @@ def test_diagnostics_cli_plans_from_the_chain_or_from_noise(smoke, capsys):
     assert "invalid choice: 'best'" in capsys.readouterr().err
 
 
-def test_plan_init_posteriors_plans_from_the_stored_chains_near_the_target(smoke, tmp_path, monkeypatch, capsys):
-    """``plan_init=posteriors``: the example hands the actors and the diagnostics the bank of stored chains; the
-    diagnostics CLI's ``--plan-init posteriors`` with no step plans a chain of a trajectory near the target."""
+def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, tmp_path, monkeypatch, capsys):
+    """``plan_init=posteriors``: the example hands the actors a bank of posteriors of the trajectories near the
+    target; the diagnostics CLI's ``--plan-init posteriors --plan-bank chains`` with no step plans a stored chain
+    of a trajectory near the target."""
     from torchrl_lpt.data import TrajectoryDataset
     from torchrl_lpt.diagnostics import main as diagnose
     from torchrl_lpt.factory import chain_bank, training_split
@@ -121,12 +122,15 @@ def test_plan_init_posteriors_plans_from_the_stored_chains_near_the_target(smoke
     bank = chain_bank(state["chains"], train.returns)
     k = state["config"]["plan_bank_k"]
     assert diagnose([str(path), "--root", str(root), "--n-traj", "4", "--json", "--plan-init", "posteriors",
-                     "--plan-steps", "0"]) == 0
+                     "--plan-bank", "chains", "--plan-steps", "0"]) == 0
     figures = json.loads(capsys.readouterr().out)
     nearest = torch.argsort((bank[1] - figures["target_return"]).abs())[:k]
     norms = bank[0][nearest].flatten(1).norm(dim=-1)
     assert float(norms.min()) - 1e-4 <= figures["plan_z0_norm"] <= float(norms.max()) + 1e-4
-    # the example, trained with plan_init=posteriors: every actor gets the stored chains as its bank
+    with pytest.raises(SystemExit):
+        diagnose([str(path), "--root", str(root), "--plan-init", "posteriors", "--plan-bank", "stored"])
+    assert "invalid choice: 'stored'" in capsys.readouterr().err
+    # the example, trained with plan_init=posteriors: the actors get a bank of the trajectories near the target
     made = []
     real = example.make_actor
 
@@ -138,11 +142,16 @@ def test_plan_init_posteriors_plans_from_the_stored_chains_near_the_target(smoke
     with contextlib.redirect_stdout(io.StringIO()):
         result = example.main(no_baselines(tiny_args(root, tmp_path / "run", "plan_init=posteriors", "plan_bank_k=3")))
     final = made[-1]
-    assert final["init_chain"] is None and final["plan_bank"] is not None
-    chains = torch.load(tmp_path / "run" / "seed0" / "checkpoint.pt", weights_only=False)["chains"]
-    valid = chains["z0_chain_valid"].bool()
-    assert torch.equal(final["plan_bank"][0], chains["z0_chain"][valid])
+    assert final["init_chain"] is None
+    # fresh posteriors (the default plan_bank) of the 3 trajectories nearest the target (data_max: the best 3)
+    assert sorted(final["plan_bank"][1].tolist()) == pytest.approx(sorted(train.returns.float().tolist())[-3:])
     assert set(result["per_seed"][0]["scores"]) >= {"LPT", "LPT-EI"}
+    made.clear()
+    with contextlib.redirect_stdout(io.StringIO()):
+        example.main(no_baselines(tiny_args(root, tmp_path / "run2", "plan_init=posteriors", "plan_bank=chains")))
+    chains = torch.load(tmp_path / "run2" / "seed0" / "checkpoint.pt", weights_only=False)["chains"]
+    valid = chains["z0_chain_valid"].bool()
+    assert torch.equal(made[-1]["plan_bank"][0], chains["z0_chain"][valid])  # plan_bank=chains: the stored chains
 
 
 def test_diagnostics_cli_sets_the_planning_sampler(smoke, capsys):
