@@ -93,8 +93,9 @@ class LPTActor(TensorDictModuleBase):
             is near the target: ``plan_bank``; see :func:`~torchrl_lpt.langevin.nearest_return_starts`).
             With ``langevin_steps=0`` the start is the plan.
         init_chain: ``[*latent_shape]`` starting point for ``plan_init="chain"``.
-        plan_bank: ``(z0 [M, *latent_shape], returns [M])`` for ``plan_init="posteriors"``, e.g.
-            :func:`~torchrl_lpt.factory.chain_bank` of the training chains.
+        plan_bank: ``(z0 [M, *latent_shape], returns [M])`` for ``plan_init="posteriors"``:
+            :func:`~torchrl_lpt.factory.posterior_bank` (fresh posteriors of the training trajectories
+            near the targets) or :func:`~torchrl_lpt.factory.chain_bank` (their stored chains).
         plan_bank_k: each plan starts from one of the ``plan_bank_k`` bank rows whose returns are
             nearest its target, drawn at random (default 16).
         sample: True: sample actions (Gaussian with the generator's ``action_std`` /

@@ -308,7 +308,7 @@ def main(argv=None) -> int:
     p.add_argument("--target-return", default=None, help="planning target y: a number, 'data_max', 'ref_max', 'env_target'")
     p.add_argument("--guidance-weight", type=float, default=1.0, help="w of the planning target (LPT-EI: > 1)")
     p.add_argument("--plan-init", choices=("chain", "noise", "posteriors"), default=None,
-                   help="start of the planning chain: the best training trajectory's chain, noise, or the chain of "
+                   help="start of the planning chain: the best training trajectory's chain, noise, or a posterior of "
                         "a training trajectory whose return is near the target (default: the checkpoint's plan_init)")
     p.add_argument("--plan-bank", choices=("fresh", "chains"), default=None,
                    help="with --plan-init posteriors: fresh posteriors of the trajectories near the target, or their "
