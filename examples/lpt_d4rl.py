@@ -300,7 +300,8 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
     diagnostics = dict(zip(("LPT", "LPT-EI"), diagnose_dataset(
         result.loss, dataset, heldout=heldout, target_return=target,
         guidance_weight=(cfg.guidance_weight, cfg.guidance_weight_ei), plan_init=starts["init_chain"],
-        plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k, plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)))
+        plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k, plan_steps=cfg.plan_langevin_steps,
+        plan_step_size=cfg.plan_step_size, seed=seed)))
     print(f"seed {seed} plan diagnostics ({'held-out' if heldout is not None else 'training'} trajectories): "
           + diagnostics["LPT"].format())
     warning = unstable_guidance(diagnostics["LPT"], diagnostics["LPT-EI"], float(dataset.returns.float().std()))

@@ -3,16 +3,17 @@
     python experiments/posterior_plans.py RUN/seed0/checkpoint.pt [--root DIR] [--targets 0 data_max] [--k 16]
         [--bank fresh|chains] [--plan-steps 0] [--episodes 100] [--out rows.json]
 
-Not the paper's planner: the product's ``plan_init="posteriors"`` (``--bank chains``) and the
-experiment it came from (``--bank fresh``). LPT plans ``z0 ~ p(z0) p(y | z)^w`` by Langevin
-(``experiments/target_sweep.py`` plays that). Under the model, ``p(z | y)`` is also
-``∫ p(z | tau, y) p(tau | y) dtau``. This script estimates that integral from the data. For each
-target ``y`` it takes the ``--k`` training trajectories whose returns are nearest ``y``. It infers a
-fresh posterior ``z0 ~ p(z0 | tau, y_tau)`` for each, with the final model (30 Langevin steps from
-noise, as the diagnostics do). Each episode then plays one of them, drawn at random, with no planning
-steps. ``--bank chains`` takes the k trajectories' persistent training chains instead (no inference:
-what ``plan_init="posteriors"`` does); ``--plan-steps N`` runs N steps of the paper's Langevin
-(``w = 1``, the checkpoint's step size) from the draw. The rows have ``target_sweep.py``'s format (``w: null``), with the same episode starts
+Not the paper's planner: the product's ``plan_init="posteriors"``, with its bank of fresh
+posteriors (``plan_bank="fresh"``, ``--bank fresh``) or of the stored training chains
+(``--bank chains``). LPT plans ``z0 ~ p(z0) p(y | z)^w`` by Langevin (``experiments/target_sweep.py``
+plays that). Under the model, ``p(z | y)`` is also ``∫ p(z | tau, y) p(tau | y) dtau``. This script
+estimates that integral from the data. For each target ``y`` it takes the ``--k`` training
+trajectories whose returns are nearest ``y``. It infers a fresh posterior ``z0 ~ p(z0 | tau, y_tau)``
+for each, with the final model (30 Langevin steps from noise, as the diagnostics do). Each episode
+then plays one of them, drawn at random, with no planning steps. ``--bank chains`` takes the k
+trajectories' persistent training chains instead (no inference: ``plan_bank="chains"``).
+``--plan-steps N`` runs N steps of the paper's Langevin (``w = 1``, the checkpoint's step size) from
+the draw. The rows have ``target_sweep.py``'s format (``w: null``), with the same episode starts
 (``evaluate(seed=0)``), so ``experiments/sweep_contrast.py`` compares the targets. A row of this
 script against the same target's row of ``target_sweep.py`` compares the two planners on the same
 starts.
