@@ -1,7 +1,7 @@
 """Plans taken from the posteriors of the training trajectories whose returns are nearest the target.
 
     python experiments/posterior_plans.py RUN/seed0/checkpoint.pt [--root DIR] [--targets 0 data_max] [--k 16]
-        [--bank fresh|chains] [--plan-steps 0] [--episodes 100] [--out rows.json]
+        [--bank fresh|chains] [--plan-steps 0] [--near-start N] [--episodes 100] [--out rows.json]
 
 Not the paper's planner: the product's ``plan_init="posteriors"``, with its bank of fresh
 posteriors (``plan_bank="fresh"``, ``--bank fresh``) or of the stored training chains
@@ -13,7 +13,10 @@ for each, with the final model (30 Langevin steps from noise, as the diagnostics
 then plays one of them, drawn at random, with no planning steps. ``--bank chains`` takes the k
 trajectories' persistent training chains instead (no inference: ``plan_bank="chains"``).
 ``--plan-steps N`` runs N steps of the paper's Langevin (``w = 1``, the checkpoint's step size) from
-the draw. The rows have ``target_sweep.py``'s format (``w: null``), with the same episode starts
+the draw. ``--near-start N`` (a probe, not in the product) also conditions on the episode's start, a
+Monte-Carlo ``p(z | y, s_0)``: each episode draws among the N of the k trajectories whose first
+position (observation dims 0-1, the maze's x-y) is nearest its own start.
+The rows have ``target_sweep.py``'s format (``w: null``), with the same episode starts
 (``evaluate(seed=0)``), so ``experiments/sweep_contrast.py`` compares the targets. A row of this
 script against the same target's row of ``target_sweep.py`` compares the two planners on the same
 starts.
@@ -37,6 +40,28 @@ from torchrl_lpt.eval import evaluate  # noqa: E402
 from torchrl_lpt.factory import chain_bank, posterior_bank, resolve_target, training_split  # noqa: E402
 
 
+class NearStartActor(LPTActor):
+    """Plans drawn among the ``near`` bank rows whose trajectory started nearest the env's start
+    (``starts`` ``[M, 2]``, the bank's first positions); no Langevin step."""
+
+    def __init__(self, *args, starts: torch.Tensor, near: int, **kwargs):
+        super().__init__(*args, **kwargs)
+        if tuple(starts.shape) != (len(self.bank_z0), 2) or near < 1:
+            raise ValueError(f"starts must be [{len(self.bank_z0)}, 2] and near >= 1, got {tuple(starts.shape)}, {near}")
+        self.starts, self.near, self._start = starts.float(), near, None
+
+    def forward(self, tensordict):
+        is_init = tensordict.get(self.is_init_key).reshape(tensordict.shape[0]).bool()
+        self._start = tensordict.get(self.observation_key)[is_init][:, :2].float()  # the envs plan() is called for
+        return super().forward(tensordict)
+
+    def plan(self, n: int, y=None, device=None):
+        distance = torch.cdist(self._start.to(self.starts.device), self.starts)  # [n, M]
+        nearest = distance.topk(min(self.near, distance.shape[1]), dim=1, largest=False).indices
+        z0 = self.bank_z0[nearest.gather(1, torch.randint(nearest.shape[1], (n, 1)))[:, 0]].to(device)
+        return z0, self.latent(z0)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint")
@@ -46,6 +71,8 @@ def main(argv=None):
     p.add_argument("--bank", choices=("fresh", "chains"), default="fresh",
                    help="fresh posteriors of the k trajectories (30 steps from noise), or their stored training chains")
     p.add_argument("--plan-steps", type=int, default=0, help="Langevin steps of the paper's planner from the draw")
+    p.add_argument("--near-start", type=int, default=None,
+                   help="draw among the N of the k whose start is nearest the episode's (with --bank fresh, 0 steps)")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
@@ -55,6 +82,9 @@ def main(argv=None):
         p.error(f"--plan-steps must be >= 0, got {args.plan_steps}")
     if args.episodes < 1:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.near_start is not None and (args.near_start < 1 or args.bank != "fresh" or args.plan_steps):
+        p.error(f"--near-start must be >= 1, with --bank fresh and --plan-steps 0; got {args.near_start}, "
+                f"--bank {args.bank}, --plan-steps {args.plan_steps}")
     if not Path(args.checkpoint).is_file():
         p.error(f"no such checkpoint: {args.checkpoint}")
     torch.set_num_threads(1)
@@ -85,15 +115,22 @@ def main(argv=None):
             nearest = torch.argsort((stored[1] - y).abs())[: args.k]
             bank, returns = stored[0][nearest], stored[1][nearest]
         # the product's actor: each plan starts from one of the bank's k rows nearest y (here: all of them)
-        actor = LPTActor(loss.prior, loss.trajectory_generator, loss.return_head, target_return=y,
-                         plan_init="posteriors", plan_bank=(bank, returns), plan_bank_k=args.k,
-                         langevin_steps=args.plan_steps, langevin_step_size=cfg.plan_step_size).eval()
+        kw = dict(target_return=y, plan_init="posteriors", plan_bank=(bank, returns), plan_bank_k=args.k,
+                  langevin_steps=args.plan_steps, langevin_step_size=cfg.plan_step_size)
+        modules = (loss.prior, loss.trajectory_generator, loss.return_head)
+        if args.near_start is None:
+            actor = LPTActor(*modules, **kw).eval()
+        else:  # the bank's trajectories are posterior_bank's rows: the k nearest y, nearest first
+            rows_k = torch.argsort((train.returns.float() - y).abs())[: args.k]
+            starts = train.data[loss.tensor_keys.observation][rows_k, 0, :2]
+            actor = NearStartActor(*modules, starts=starts, near=args.near_start, **kw).eval()
         with torch.no_grad():  # r(U(z)) of the whole bank (drawing from it here would shift the episodes' draws)
             pred = float(loss.predict_return(actor.latent(actor.bank_z0)).mean())
         torch.manual_seed(0)  # the draws and the Langevin noise
         r = evaluate(actor, make_env, episodes=args.episodes, n_envs=args.episodes, seed=0,
                      ref_scores=train.ref_scores, max_steps=cfg.max_episode_steps, parallel=False)
         row = {"target": t, "y": y, "w": None, "k": args.k, "bank": args.bank, "plan_steps": args.plan_steps,
+               "near_start": args.near_start,
                "bank_returns": returns.tolist(),
                "plan_return_pred": pred, "score": r.score, "return_mean": float(r.returns.mean()),
                "returns": r.returns.tolist(), "success": None if r.success is None else float(r.success.mean()),
@@ -105,7 +142,7 @@ def main(argv=None):
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"policy": "lpt-posteriors", "k": args.k, "bank": args.bank, "plan_steps": args.plan_steps,
-                       "rows": rows}, f, indent=2)
+                       "near_start": args.near_start, "rows": rows}, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -533,3 +533,19 @@ def test_posterior_plans_play_the_posteriors_of_the_trajectories_nearest_each_ta
     with pytest.raises(SystemExit):
         plans.main([str(path), "--root", str(root), "--plan-steps", "-1"])
     assert "--plan-steps must be >= 0" in capsys.readouterr().err
+    # --near-start: each plan is the bank row whose trajectory started nearest the episode's start
+    starts = torch.tensor([[0.0, 0.0], [5.0, 5.0], [10.0, 10.0]])
+    near = plans.NearStartActor(loss.prior, loss.trajectory_generator, loss.return_head, target_return=0.0,
+                                plan_init="posteriors", plan_bank=(bank, bank_returns), langevin_steps=0,
+                                starts=starts, near=1).eval()
+    obs = torch.zeros(3, train.obs_dim)
+    obs[:, :2] = torch.tensor([[9.0, 11.0], [0.5, -0.2], [4.8, 5.1]])
+    from tensordict import TensorDict
+    td = TensorDict({"observation": obs, "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
+    assert torch.equal(near(td)["next", "lpt_z0"], bank[torch.tensor([2, 0, 1])])
+    plans.main([str(path), "--root", str(root), "--targets", "data_max", "--k", "3", "--near-start", "2",
+                "--episodes", "2", "--out", str(tmp_path / "near.json")])
+    assert json.loads((tmp_path / "near.json").read_text())["near_start"] == 2
+    with pytest.raises(SystemExit):
+        plans.main([str(path), "--root", str(root), "--near-start", "2", "--bank", "chains"])
+    assert "--near-start must be >= 1, with --bank fresh" in capsys.readouterr().err
