@@ -37,7 +37,8 @@ from torchrl_lpt.actor import LPTActor  # noqa: E402
 from torchrl_lpt.checkpoint import load_checkpoint  # noqa: E402
 from torchrl_lpt.data import TrajectoryDataset  # noqa: E402
 from torchrl_lpt.eval import evaluate  # noqa: E402
-from torchrl_lpt.factory import chain_bank, posterior_bank, resolve_target, training_split  # noqa: E402
+from torchrl_lpt.factory import (  # noqa: E402
+    chain_bank, nearest_return_rows, posterior_bank, resolve_target, training_split)
 
 
 class NearStartActor(LPTActor):
@@ -112,7 +113,7 @@ def main(argv=None):
         if args.bank == "fresh":
             bank, returns = posterior_bank(loss, train, y, args.k)
         else:
-            nearest = torch.argsort((stored[1] - y).abs())[: args.k]
+            nearest = nearest_return_rows(stored[1], [y], args.k)
             bank, returns = stored[0][nearest], stored[1][nearest]
         # the product's actor: each plan starts from one of the bank's k rows nearest y (here: all of them)
         kw = dict(target_return=y, plan_init="posteriors", plan_bank=(bank, returns), plan_bank_k=args.k,
@@ -120,9 +121,8 @@ def main(argv=None):
         modules = (loss.prior, loss.trajectory_generator, loss.return_head)
         if args.near_start is None:
             actor = LPTActor(*modules, **kw).eval()
-        else:  # the bank's trajectories are posterior_bank's rows: the k nearest y, nearest first
-            rows_k = torch.argsort((train.returns.float() - y).abs())[: args.k]
-            starts = train.data[loss.tensor_keys.observation][rows_k, 0, :2]
+        else:  # the bank's trajectories are posterior_bank's rows
+            starts = train.data[loss.tensor_keys.observation][nearest_return_rows(train.returns, [y], args.k), 0, :2]
             actor = NearStartActor(*modules, starts=starts, near=args.near_start, **kw).eval()
         with torch.no_grad():  # r(U(z)) of the whole bank (drawing from it here would shift the episodes' draws)
             pred = float(loss.predict_return(actor.latent(actor.bank_z0)).mean())

@@ -27,7 +27,7 @@ from torchrl_lpt.baselines.dt import load_dt
 from torchrl_lpt.checkpoint import load_checkpoint
 from torchrl_lpt.data import TrajectoryDataset
 from torchrl_lpt.eval import evaluate
-from torchrl_lpt.factory import best_chain, make_actor, resolve_target, training_split
+from torchrl_lpt.factory import make_actor, plan_starts, resolve_target, training_split
 
 
 def example_env_factory():
@@ -48,7 +48,8 @@ def main(argv=None):
                    help="lpt: the checkpoint's actor; dt: the run's saved DT baseline with its token at y")
     p.add_argument("--dt-file", default=None, help="--policy dt: the DT file (default dt.pt beside the checkpoint)")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--plan-init", choices=["chain", "noise"], default=None, help="default: the run's config")
+    p.add_argument("--plan-init", choices=["chain", "noise", "posteriors"], default=None,
+                   help="default: the run's config (posteriors: the run's plan_bank, plan_bank_k)")
     p.add_argument("--plan-step-size", type=float, default=None, help="planning Langevin step (default: the run's)")
     p.add_argument("--plan-steps", type=int, default=None, help="planning Langevin steps (default: the run's; 0: the start is the plan)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
@@ -81,10 +82,11 @@ def main(argv=None):
     loss, cfg, state = load_checkpoint(args.checkpoint)
     loss.eval()
     cfg = dataclasses.replace(cfg, plan_step_size=args.plan_step_size or cfg.plan_step_size,
-                              plan_langevin_steps=cfg.plan_langevin_steps if args.plan_steps is None else args.plan_steps)
+                              plan_init=args.plan_init or cfg.plan_init,
+                              plan_langevin_steps=(cfg.plan_langevin_steps if args.plan_steps is None
+                                                   else args.plan_steps))
     full = TrajectoryDataset.from_minari(state["spec"]["source"], root=args.root)
     train, _ = training_split(full, int(state["spec"]["n_traj"]), repr(state["spec"]["source"]))
-    init = best_chain(state["chains"], train.returns)
     post_norm = float(state["chains"]["z0_chain"][state["chains"]["z0_chain_valid"]].flatten(1).norm(dim=1).mean())
     make_env, _ = example_env_factory()(train, state["spec"]["source"], args.root)
     rows = []
@@ -113,8 +115,9 @@ def main(argv=None):
             if dt is not None:  # the DT baseline's token at y: nothing is planned
                 actor, pred, z0_norm = dt.policy(y), None, None
             else:
-                actor = make_actor(loss, cfg, target_return=y, guidance_weight=w, init_chain=init,
-                                   plan_init=args.plan_init)
+                # the run's planner (cfg.plan_init): the best chain, or the posteriors near this target
+                starts = plan_starts(cfg, state["chains"], train.returns, loss=loss, dataset=train, targets=[y])
+                actor = make_actor(loss, cfg, target_return=y, guidance_weight=w, **starts)
                 torch.manual_seed(0)
                 z0, z = actor.plan(64)
                 with torch.no_grad():

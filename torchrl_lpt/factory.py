@@ -34,6 +34,7 @@ __all__ = [
     "resolve_target",
     "best_chain",
     "chain_bank",
+    "nearest_return_rows",
     "posterior_bank",
     "plan_starts",
     "make_actor",
@@ -211,6 +212,15 @@ def chain_bank(chains: dict, returns: torch.Tensor) -> tuple[torch.Tensor, torch
     return chains["z0_chain"][valid].clone(), returns[valid].float().clone()
 
 
+def nearest_return_rows(returns: torch.Tensor, targets, k: int) -> torch.Tensor:
+    """Row indices of the ``k`` returns nearest each of ``targets``: nearest first, target by target, each row once."""
+    returns = returns.float()
+    rows = []
+    for y in torch.as_tensor(targets, dtype=torch.float32).reshape(-1).tolist():
+        rows += [r for r in torch.argsort((returns - y).abs())[:k].tolist() if r not in rows]
+    return torch.tensor(rows, dtype=torch.long)
+
+
 def posterior_bank(loss: LPTLoss, dataset, targets, k: int = 16, *, n_steps: int = 30,
                    seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """``(z0 [M, *latent_shape], returns [M])``: fresh posteriors ``z0 ~ p(z0 | tau, y_tau)`` (``n_steps`` Langevin
@@ -222,16 +232,12 @@ def posterior_bank(loss: LPTLoss, dataset, targets, k: int = 16, *, n_steps: int
         raise ValueError(f"posterior_bank: targets must be finite numbers, at least one, got {targets.tolist()}")
     if k < 1 or n_steps < 1:
         raise ValueError(f"posterior_bank: k and n_steps must be >= 1, got {k} and {n_steps}")
-    returns = dataset.returns.float()
-    rows = []  # nearest first, target by target, each trajectory once
-    for y in targets.tolist():
-        rows += [r for r in torch.argsort((returns - y).abs())[:k].tolist() if r not in rows]
-    rows = torch.tensor(rows)
+    rows = nearest_return_rows(dataset.returns, targets, k)
     keys = loss.tensor_keys
     batch = crop_batch(dataset.data[rows].exclude(keys.chain, keys.chain_valid), keys.mask,
                        (keys.observation, keys.action, keys.action_mask, keys.mask))
     z0, _, _ = posterior_chains(loss, batch, n_chains=1, n_steps=n_steps, generator=torch.Generator().manual_seed(seed))
-    return z0[0].detach(), returns[rows].clone()
+    return z0[0].detach(), dataset.returns.float()[rows].clone()
 
 
 def plan_starts(cfg: LPTConfig, chains: dict, returns: torch.Tensor, *, loss: LPTLoss | None = None,

@@ -33,7 +33,8 @@ from tensordict.utils import NestedKey
 from .modules.wiring import find_part, output_key, single_in_key
 
 __all__ = ["langevin_sample", "LangevinResult", "standard_normal_log_prob", "plan_log_prob", "infer_plan",
-           "check_plan_target", "nearest_return_starts", "posterior_chains", "crop_batch", "MAX_TARGET_SCALES", "OFFICIAL_LANGEVIN_STEP", "PLAN_LANGEVIN_STEPS"]
+           "check_plan_target", "nearest_return_starts", "posterior_chains", "crop_batch", "MAX_TARGET_SCALES",
+           "OFFICIAL_LANGEVIN_STEP", "PLAN_LANGEVIN_STEPS"]
 
 OFFICIAL_LANGEVIN_STEP = 0.3**2 / 2  # the tables' 0.3 in the official parametrisation: s = 0.045
 PLAN_LANGEVIN_STEPS = 20  # Algorithm 2's N (official code)

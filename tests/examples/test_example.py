@@ -209,6 +209,31 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
         assert r["success"] == pytest.approx(sum(r["successes"]) / 2)
         assert abs(r["return_mean"] - sum(r["returns"]) / 2) < 1e-6
     assert state["step"] == 4  # the sweep only reads the checkpoint
+    # --plan-init posteriors, 0 steps: each plan is a fresh posterior of a trajectory near its target
+    from torchrl_lpt.checkpoint import load_checkpoint
+    from torchrl_lpt.data import TrajectoryDataset
+    from torchrl_lpt.factory import posterior_bank, training_split
+
+    sweep.main(ckpt + ["--targets", "data_max", "--weights", "1", "--episodes", "2", "--plan-steps", "0",
+                       "--plan-init", "posteriors", "--out", str(tmp_path / "post.json")])
+    row = json.loads((tmp_path / "post.json").read_text())["rows"][0]
+    loss, cfg, _ = load_checkpoint(out / "seed0" / "checkpoint.pt")
+    train, _ = training_split(TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root)),
+                              int(state["spec"]["n_traj"]))
+    bank = posterior_bank(loss.eval(), train, [row["y"]], cfg.plan_bank_k)
+    norms = bank[0].flatten(1).norm(dim=1)
+    assert float(norms.min()) - 1e-4 <= row["plan_z0_norm"] <= float(norms.max()) + 1e-4
+    # the same 64 draws from that bank (the sweep plans 64 after seeding 0): the same mean norm
+    from dataclasses import replace
+
+    from torchrl_lpt.factory import make_actor
+
+    actor = make_actor(loss, replace(cfg, plan_init="posteriors", plan_langevin_steps=0), target_return=row["y"],
+                       plan_bank=bank)
+    torch.manual_seed(0)
+    z0, _ = actor.plan(64)
+    assert all(any(torch.equal(p, b) for b in bank[0]) for p in z0)
+    assert row["plan_z0_norm"] == pytest.approx(float(z0.flatten(1).norm(dim=1).mean()), rel=1e-6)
 
 
 @pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the DT baseline needs transformers")
