@@ -13,9 +13,10 @@ for each, with the final model (30 Langevin steps from noise, as the diagnostics
 then plays one of them, drawn at random, with no planning steps. ``--bank chains`` takes the k
 trajectories' persistent training chains instead (no inference: ``plan_bank="chains"``).
 ``--plan-steps N`` runs N steps of the paper's Langevin (``w = 1``, the checkpoint's step size) from
-the draw. ``--near-start N`` (a probe, not in the product) also conditions on the episode's start, a
-Monte-Carlo ``p(z | y, s_0)``: each episode draws among the N of the k trajectories whose first
-position (observation dims 0-1, the maze's x-y) is nearest its own start.
+the draw. ``--near-start N`` also conditions on the episode's start, a Monte-Carlo ``p(z | y, s_0)``:
+each episode draws among the N of the k trajectories whose first observation is nearest its own
+(the product's ``plan_bank_start_k=N``: distance in the generator's normalised observations; until
+2026-12-21 this probe measured it on the raw x-y position alone, docs/example.md).
 The rows have ``target_sweep.py``'s format (``w: null``), with the same episode starts
 (``evaluate(seed=0)``), so ``experiments/sweep_contrast.py`` compares the targets. A row of this
 script against the same target's row of ``target_sweep.py`` compares the two planners on the same
@@ -38,29 +39,7 @@ from torchrl_lpt.checkpoint import load_checkpoint  # noqa: E402
 from torchrl_lpt.data import TrajectoryDataset  # noqa: E402
 from torchrl_lpt.eval import evaluate  # noqa: E402
 from torchrl_lpt.factory import (  # noqa: E402
-    chain_bank, nearest_return_rows, posterior_bank, resolve_target, training_split)
-
-
-class NearStartActor(LPTActor):
-    """Plans drawn among the ``near`` bank rows whose trajectory started nearest the env's start
-    (``starts`` ``[M, 2]``, the bank's first positions); no Langevin step."""
-
-    def __init__(self, *args, starts: torch.Tensor, near: int, **kwargs):
-        super().__init__(*args, **kwargs)
-        if tuple(starts.shape) != (len(self.bank_z0), 2) or near < 1:
-            raise ValueError(f"starts must be [{len(self.bank_z0)}, 2] and near >= 1, got {tuple(starts.shape)}, {near}")
-        self.starts, self.near, self._start = starts.float(), near, None
-
-    def forward(self, tensordict):
-        is_init = tensordict.get(self.is_init_key).reshape(tensordict.shape[0]).bool()
-        self._start = tensordict.get(self.observation_key)[is_init][:, :2].float()  # the envs plan() is called for
-        return super().forward(tensordict)
-
-    def plan(self, n: int, y=None, device=None):
-        distance = torch.cdist(self._start.to(self.starts.device), self.starts)  # [n, M]
-        nearest = distance.topk(min(self.near, distance.shape[1]), dim=1, largest=False).indices
-        z0 = self.bank_z0[nearest.gather(1, torch.randint(nearest.shape[1], (n, 1)))[:, 0]].to(device)
-        return z0, self.latent(z0)
+    chain_bank, first_observations, nearest_return_rows, posterior_bank, resolve_target, training_split)
 
 
 def main(argv=None):
@@ -118,12 +97,10 @@ def main(argv=None):
         # the product's actor: each plan starts from one of the bank's k rows nearest y (here: all of them)
         kw = dict(target_return=y, plan_init="posteriors", plan_bank=(bank, returns), plan_bank_k=args.k,
                   langevin_steps=args.plan_steps, langevin_step_size=cfg.plan_step_size)
-        modules = (loss.prior, loss.trajectory_generator, loss.return_head)
-        if args.near_start is None:
-            actor = LPTActor(*modules, **kw).eval()
-        else:  # the bank's trajectories are posterior_bank's rows
-            starts = train.data[loss.tensor_keys.observation][nearest_return_rows(train.returns, [y], args.k), 0, :2]
-            actor = NearStartActor(*modules, starts=starts, near=args.near_start, **kw).eval()
+        if args.near_start is not None:  # the product's start-conditioned draw: the bank's first observations
+            kw.update(plan_bank=(bank, returns, first_observations(train, nearest_return_rows(train.returns, [y], args.k))),
+                      plan_bank_start_k=args.near_start)
+        actor = LPTActor(loss.prior, loss.trajectory_generator, loss.return_head, **kw).eval()
         with torch.no_grad():  # r(U(z)) of the whole bank (drawing from it here would shift the episodes' draws)
             pred = float(loss.predict_return(actor.latent(actor.bank_z0)).mean())
         torch.manual_seed(0)  # the draws and the Langevin noise

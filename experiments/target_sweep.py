@@ -50,6 +50,11 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--plan-init", choices=["chain", "noise", "posteriors"], default=None,
                    help="default: the run's config (posteriors: the run's plan_bank, plan_bank_k)")
+    p.add_argument("--plan-bank-k", type=int, default=None,
+                   help="with --plan-init posteriors: training trajectories nearest y to draw from (default: the run's)")
+    p.add_argument("--plan-bank-start-k", type=int, default=None,
+                   help="with --plan-init posteriors: draw among the N of those whose start is nearest the episode's "
+                        "(default: the run's plan_bank_start_k; 0: the return alone)")
     p.add_argument("--plan-step-size", type=float, default=None, help="planning Langevin step (default: the run's)")
     p.add_argument("--plan-steps", type=int, default=None, help="planning Langevin steps (default: the run's; 0: the start is the plan)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
@@ -72,7 +77,8 @@ def main(argv=None):
         except (FileNotFoundError, ValueError) as e:
             p.error(f"{e} (train one with examples/lpt_d4rl.py --baseline dt, or pass --dt-file)")
         planning = [f for f, v in (("--plan-init", args.plan_init), ("--plan-step-size", args.plan_step_size),
-                                    ("--plan-steps", args.plan_steps)) if v is not None]
+                                    ("--plan-steps", args.plan_steps), ("--plan-bank-k", args.plan_bank_k),
+                                    ("--plan-bank-start-k", args.plan_bank_start_k)) if v is not None]
         if planning:
             p.error(f"{', '.join(planning)} set how LPT plans; --policy dt plans nothing")
     elif args.dt_file:
@@ -81,10 +87,20 @@ def main(argv=None):
     torch.set_num_threads(1)
     loss, cfg, state = load_checkpoint(args.checkpoint)
     loss.eval()
-    cfg = dataclasses.replace(cfg, plan_step_size=args.plan_step_size or cfg.plan_step_size,
-                              plan_init=args.plan_init or cfg.plan_init,
-                              plan_langevin_steps=(cfg.plan_langevin_steps if args.plan_steps is None
-                                                   else args.plan_steps))
+    try:
+        cfg = dataclasses.replace(cfg, plan_step_size=args.plan_step_size or cfg.plan_step_size,
+                                  plan_init=args.plan_init or cfg.plan_init,
+                                  plan_langevin_steps=(cfg.plan_langevin_steps if args.plan_steps is None
+                                                       else args.plan_steps),
+                                  plan_bank_k=cfg.plan_bank_k if args.plan_bank_k is None else args.plan_bank_k,
+                                  plan_bank_start_k=(cfg.plan_bank_start_k if args.plan_bank_start_k is None
+                                                     else args.plan_bank_start_k))
+    except ValueError as e:
+        p.error(str(e))
+    if cfg.plan_init != "posteriors" and dt is None and (args.plan_bank_k is not None
+                                                         or args.plan_bank_start_k is not None):
+        p.error(f"--plan-bank-k and --plan-bank-start-k choose among posteriors: they need --plan-init posteriors "
+                f"(the run plans from {cfg.plan_init!r})")
     full = TrajectoryDataset.from_minari(state["spec"]["source"], root=args.root)
     train, _ = training_split(full, int(state["spec"]["n_traj"]), repr(state["spec"]["source"]))
     post_norm = float(state["chains"]["z0_chain"][state["chains"]["z0_chain_valid"]].flatten(1).norm(dim=1).mean())
@@ -119,7 +135,9 @@ def main(argv=None):
                 starts = plan_starts(cfg, state["chains"], train.returns, loss=loss, dataset=train, targets=[y])
                 actor = make_actor(loss, cfg, target_return=y, guidance_weight=w, **starts)
                 torch.manual_seed(0)
-                z0, z = actor.plan(64)
+                # near-start draws need a start: the bank's own trajectories' (the episodes' come from the env)
+                first = None if actor.bank_obs is None else actor.bank_obs[torch.randint(len(actor.bank_obs), (64,))]
+                z0, z = actor.plan(64, observation=first)
                 with torch.no_grad():
                     pred = float(loss.predict_return(z).mean())  # r(U(z)), data units
                 z0_norm = float(z0.flatten(1).norm(dim=1).mean())
@@ -137,7 +155,9 @@ def main(argv=None):
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"policy": args.policy, "posterior_z0_norm": post_norm, "plan_step_size": cfg.plan_step_size,
-                       "plan_langevin_steps": cfg.plan_langevin_steps, "rows": rows}, f, indent=2)
+                       "plan_langevin_steps": cfg.plan_langevin_steps, "plan_init": cfg.plan_init,
+                       "plan_bank": cfg.plan_bank, "plan_bank_k": cfg.plan_bank_k,
+                       "plan_bank_start_k": cfg.plan_bank_start_k, "rows": rows}, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -95,9 +95,16 @@ class LPTActor(TensorDictModuleBase):
         init_chain: ``[*latent_shape]`` starting point for ``plan_init="chain"``.
         plan_bank: ``(z0 [M, *latent_shape], returns [M])`` for ``plan_init="posteriors"``:
             :func:`~torchrl_lpt.factory.posterior_bank` (fresh posteriors of the training trajectories
-            near the targets) or :func:`~torchrl_lpt.factory.chain_bank` (their stored chains).
+            near the targets) or :func:`~torchrl_lpt.factory.chain_bank` (their stored chains); with
+            ``plan_bank_start_k``, ``(z0, returns, first_obs [M, obs_dim])``, each trajectory's first
+            observation (``posterior_bank(..., starts=True)``).
         plan_bank_k: each plan starts from one of the ``plan_bank_k`` bank rows whose returns are
             nearest its target, drawn at random (default 16).
+        plan_bank_start_k: 0 (default): the draw knows the return only. ``N >= 1``: among those
+            ``plan_bank_k``, the draw is among the ``N`` whose first observation is nearest the
+            observation the env plans from (the episode's first; the current one on a replan), in
+            the generator's normalised units: ``p(z0 | y, s_0)`` rather than ``p(z0 | y)``, an option
+            beyond the paper (docs/model.md).
         sample: True: sample actions (Gaussian with the generator's ``action_std`` /
             categorical); False: the mean / argmax; None (default): follow the exploration type.
         kv_cache: act incrementally from a per-env key/value cache (see above). Default True.
@@ -122,6 +129,7 @@ class LPTActor(TensorDictModuleBase):
         init_chain: torch.Tensor | None = None,
         plan_bank: tuple[torch.Tensor, torch.Tensor] | None = None,
         plan_bank_k: int = 16,
+        plan_bank_start_k: int = 0,
         sample: bool | None = None,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
@@ -148,11 +156,13 @@ class LPTActor(TensorDictModuleBase):
             raise ValueError(f"plan_init must be 'noise', 'chain' or 'posteriors', got {plan_init!r}")
         self.register_buffer("bank_z0", None)
         self.register_buffer("bank_returns", None)
-        self.plan_bank_k = None
+        self.register_buffer("bank_obs", None)
+        self.plan_bank_k, self.plan_bank_start_k = None, 0
         if plan_init == "posteriors":
-            self._set_bank(plan_bank, plan_bank_k)
-        elif plan_bank is not None:
-            raise ValueError(f"plan_bank is used with plan_init='posteriors' only, got plan_init={plan_init!r}")
+            self._set_bank(plan_bank, plan_bank_k, plan_bank_start_k)
+        elif plan_bank is not None or plan_bank_start_k:
+            raise ValueError(f"plan_bank and plan_bank_start_k are used with plan_init='posteriors' only, "
+                             f"got plan_init={plan_init!r}")
         if plan_init == "chain":
             if init_chain is None or tuple(init_chain.shape) != self.latent_shape:
                 raise ValueError(f"plan_init='chain' needs init_chain of shape {self.latent_shape}, got "
@@ -199,11 +209,14 @@ class LPTActor(TensorDictModuleBase):
         self.in_keys = [self.observation_key, self.is_init_key, *self.state_keys]
         self.out_keys = [self.action_key, *[("next", s) for s in self.state_keys]]
 
-    def _set_bank(self, plan_bank, k: int) -> None:
-        if plan_bank is None or len(plan_bank) != 2:
-            raise ValueError("plan_init='posteriors' needs plan_bank=(z0 [M, *latent_shape], returns [M]), e.g. "
-                             "torchrl_lpt.factory.posterior_bank(loss, dataset, [y]) or chain_bank(chains, dataset.returns)")
-        z0, returns = (torch.as_tensor(t) for t in plan_bank)
+    def _set_bank(self, plan_bank, k: int, start_k: int) -> None:
+        if plan_bank is None or len(plan_bank) not in (2, 3):
+            raise ValueError("plan_init='posteriors' needs plan_bank=(z0 [M, *latent_shape], returns [M]) or (z0, "
+                             "returns, first_obs [M, obs_dim]), e.g. torchrl_lpt.factory.posterior_bank(loss, dataset, "
+                             "[y]) or chain_bank(chains, dataset.returns)")
+        if isinstance(start_k, bool) or not isinstance(start_k, int) or start_k < 0:
+            raise ValueError(f"plan_bank_start_k must be an int >= 0 (0: the draw knows the return only), got {start_k!r}")
+        z0, returns = (torch.as_tensor(t) for t in plan_bank[:2])
         if z0.ndim != 1 + len(self.latent_shape) or tuple(z0.shape[1:]) != self.latent_shape or len(z0) == 0:
             raise ValueError(f"plan_bank's z0 must be [M >= 1, *{self.latent_shape}], got {tuple(z0.shape)}")
         if tuple(returns.shape) != (len(z0),) or not torch.isfinite(returns.float()).all():
@@ -215,7 +228,16 @@ class LPTActor(TensorDictModuleBase):
             raise ValueError(f"plan_bank_k must be an int >= 1, got {k!r}")
         self.register_buffer("bank_z0", z0.detach().float().clone())
         self.register_buffer("bank_returns", returns.detach().float().clone())
-        self.plan_bank_k = k
+        self.plan_bank_k, self.plan_bank_start_k = k, start_k
+        if start_k:
+            obs_dim = self.generator.obs_dim
+            first = None if len(plan_bank) < 3 else torch.as_tensor(plan_bank[2])
+            if first is None or tuple(first.shape) != (len(z0), obs_dim) or not torch.isfinite(first.float()).all():
+                raise ValueError(f"plan_bank_start_k={start_k} draws near the episode's start: plan_bank must be (z0, "
+                                 f"returns, first_obs) with first_obs [{len(z0)}, {obs_dim}] finite (each bank "
+                                 f"trajectory's first observation, posterior_bank(..., starts=True)), got "
+                                 f"{'none' if first is None else tuple(first.shape)}")
+            self.register_buffer("bank_obs", first.detach().float().clone())
 
     @property
     def generator(self):
@@ -250,20 +272,34 @@ class LPTActor(TensorDictModuleBase):
         return self._window.primer()
 
     # ------------------------------------------------------------------
-    def plan(self, n: int, y: torch.Tensor | None = None, device=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Infer ``n`` plans; returns ``(z0, z)``, each ``[n, *latent_shape]``."""
+    def plan(self, n: int, y: torch.Tensor | None = None, device=None,
+             observation: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Infer ``n`` plans; returns ``(z0, z)``, each ``[n, *latent_shape]``. ``observation`` ``[n, obs_dim]``: where
+        each plan starts acting (needed with ``plan_bank_start_k``; the actor passes the env's)."""
         y = self.target_return if y is None else torch.as_tensor(y, dtype=torch.float32)
         y = y.to(device).expand(n) if y.ndim == 0 else y.to(device)
         z0_init = None
         if self.init_chain is not None:
             z0_init = self.init_chain.to(device).expand(n, *self.latent_shape).clone()
         elif self.bank_z0 is not None:
-            z0_init = nearest_return_starts(self.bank_z0, self.bank_returns, y, self.plan_bank_k).to(device)
+            near = {}
+            if self.plan_bank_start_k:
+                if observation is None:
+                    raise ValueError("LPTActor.plan: plan_bank_start_k draws near each plan's start; pass "
+                                     "observation= [n, obs_dim]")
+                near = dict(bank_obs=self._normalised(self.bank_obs), obs=self._normalised(observation.reshape(n, -1)),
+                            start_k=self.plan_bank_start_k)
+            z0_init = nearest_return_starts(self.bank_z0, self.bank_returns, y, self.plan_bank_k, **near).to(device)
         with torch.enable_grad():
             z0 = infer_plan(self.prior, self.return_head, y, self.latent_shape, guidance_weight=self.guidance_weight,
                             n_steps=self.langevin_steps, step_size=self.langevin_step_size, noise=self.langevin_noise,
                             z0_init=z0_init)
         return z0, self.latent(z0)
+
+    def _normalised(self, observation: torch.Tensor) -> torch.Tensor:
+        """Observations in the generator's normalised units (where start distances are measured)."""
+        gen = self.generator
+        return (observation.to(gen.obs_loc.device).float() - gen.obs_loc) / gen.obs_scale
 
     @torch.no_grad()
     def latent(self, z0: torch.Tensor) -> torch.Tensor:
@@ -312,7 +348,7 @@ class LPTActor(TensorDictModuleBase):
             episode = state[EPISODE_KEY].reshape(N).clone()
         if is_init.any():
             idx = is_init.nonzero().squeeze(-1)
-            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device)
+            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device, observation=obs[idx])
             z0[idx], z[idx] = new_z0, new_z
             if zkv is not None:
                 zkv[idx] = self.kv_cache.latent_kv(new_z)
@@ -328,7 +364,7 @@ class LPTActor(TensorDictModuleBase):
                                  "tensordict was computed under the old plan; use the actor-held cache (default) "
                                  "or kv_cache=False")
             idx = replan.nonzero().squeeze(-1)
-            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device)
+            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device, observation=obs[idx])
             z0[idx], z[idx] = new_z0, new_z
             if zkv is not None:
                 zkv[idx] = self.kv_cache.latent_kv(new_z)

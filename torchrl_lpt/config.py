@@ -87,6 +87,9 @@ class LPTConfig:
             ``"chains"`` (the stored training chains; free, but they moved the behaviour less on
             maze2d-umaze, docs/example.md).
         plan_bank_k: how many training trajectories ``plan_init="posteriors"`` draws from.
+        plan_bank_start_k: 0 (default): that draw knows the target return only. ``N >= 1``: among the
+            ``plan_bank_k``, it is among the ``N`` whose first observation is nearest the episode's
+            (``p(z0 | y, s_0)``, beyond the paper; docs/model.md).
         guidance_weight: ``w`` of plain LPT (1). guidance_weight_ei: ``w`` of LPT-EI.
         max_episode_steps: evaluation horizon; None: the env's own.
     """
@@ -134,6 +137,7 @@ class LPTConfig:
     plan_init: str = "chain"
     plan_bank: str = "fresh"
     plan_bank_k: int = 16
+    plan_bank_start_k: int = 0
     guidance_weight: float = 1.0
     guidance_weight_ei: float = 3.0
     max_episode_steps: int | None = None
@@ -179,6 +183,8 @@ class LPTConfig:
             ("plan_init", self.plan_init in ("chain", "noise", "posteriors"), "'chain', 'noise' or 'posteriors'"),
             ("plan_bank", self.plan_bank in ("fresh", "chains"), "'fresh' or 'chains'"),
             ("plan_bank_k", isinstance(self.plan_bank_k, int) and self.plan_bank_k >= 1, "an int >= 1"),
+            ("plan_bank_start_k", isinstance(self.plan_bank_start_k, int) and not isinstance(self.plan_bank_start_k, bool)
+             and self.plan_bank_start_k >= 0, "an int >= 0 (0: the draw knows the return only)"),
             ("guidance_weight", 0 <= self.guidance_weight < float("inf"), "a finite number >= 0"),
             ("guidance_weight_ei", 0 <= self.guidance_weight_ei < float("inf"), "a finite number >= 0"),
             ("env_target", self.env_target is None or self.env_target == self.env_target, "a finite number or None"),

@@ -143,7 +143,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
                      guidance_weight: float | Sequence[float] = 1.0,
                      top: TensorDictBase | None = None, n_chains: int = 2, posterior_steps: int = 30,
                      plan_steps: int = 20, plan_step_size: float | None = None, plan_init: torch.Tensor | None = None,
-                     plan_bank: tuple[torch.Tensor, torch.Tensor] | None = None, plan_bank_k: int = 16,
+                     plan_bank: tuple | None = None, plan_bank_k: int = 16, plan_bank_start_k: int = 0,
                      prior_draws: int = 8, seed: int = 0) -> PlanDiagnostics:
     """Measure whether a trained LPT's plan carries information (see the module docstring).
 
@@ -163,6 +163,9 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         plan_bank, plan_bank_k: ``plan_init="posteriors"``'s starts instead: each plan starts from a bank row
             drawn among the ``plan_bank_k`` whose returns are nearest its target
             (:func:`~torchrl_lpt.langevin.nearest_return_starts`); not with ``plan_init``.
+        plan_bank_start_k: with ``N >= 1`` (and a bank ``(z0, returns, first_obs)``), the draw for each top
+            trajectory is among the ``N`` of those whose first observation is nearest that trajectory's own first
+            observation (as :class:`~torchrl_lpt.LPTActor` draws for an episode).
         prior_draws: prior plans per top trajectory; the ``*_gain_top*`` figures are against their mean
             log-likelihood.
         seed: seeds every random draw, so two calls on the same model agree.
@@ -182,6 +185,9 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         raise ValueError(f"target_return must be finite, got {target_return!r}")
     if plan_init is not None and plan_bank is not None:
         raise ValueError("plan_diagnostics: give plan_init (one start) or plan_bank (starts near each target), not both")
+    if plan_bank_start_k and (plan_bank is None or len(plan_bank) != 3):
+        raise ValueError("plan_diagnostics: plan_bank_start_k draws near each trajectory's start: give plan_bank="
+                         "(z0, returns, first_obs), e.g. factory.posterior_bank(..., starts=True)")
     g = torch.Generator().manual_seed(seed)
     k = loss.tensor_keys
     step_keys = (k.observation, k.action, k.action_mask, k.mask)
@@ -221,10 +227,16 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     init = None if plan_init is None else plan_init.expand(n_top, *loss.latent_shape).clone()
     y_top = top.get(k.return_).float().reshape(n_top)
 
+    near = {}
+    if plan_bank_start_k:  # each top trajectory's plan drawn near its own start, in the generator's units
+        first_top = top.get(k.observation)[:, 0].reshape(n_top, -1).float()
+        near = dict(bank_obs=(plan_bank[2].float() - gen.obs_loc) / gen.obs_scale,
+                    obs=(first_top - gen.obs_loc) / gen.obs_scale, start_k=plan_bank_start_k)
+
     def plan(targets, w):
         start = None if init is None else init.clone()
         if plan_bank is not None:
-            start = nearest_return_starts(*plan_bank, targets, plan_bank_k, generator=g)
+            start = nearest_return_starts(plan_bank[0], plan_bank[1], targets, plan_bank_k, generator=g, **near)
         with torch.enable_grad():
             return infer_plan(loss.prior, loss.return_head, targets, loss.latent_shape, return_pred_key=k.return_pred,
                               guidance_weight=w, n_steps=plan_steps, step_size=plan_step_size or loss.langevin_step_size,
@@ -276,7 +288,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
 
 def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_traj: int = 128, n_top: int = 32,
                      guidance_weight: float | Sequence[float] = 1.0, plan_init: torch.Tensor | None = None,
-                     plan_bank: tuple[torch.Tensor, torch.Tensor] | None = None, plan_bank_k: int = 16,
+                     plan_bank: tuple | None = None, plan_bank_k: int = 16, plan_bank_start_k: int = 0,
                      plan_steps: int = 20,
                      plan_step_size: float | None = None, seed: int = 0) -> PlanDiagnostics:
     """:func:`plan_diagnostics` on ``n_traj`` random trajectories of ``heldout`` (or of ``dataset``, the
@@ -287,7 +299,8 @@ def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_tra
     top = torch.argsort(source.returns, descending=True)[: min(n_top, len(source))]
     return plan_diagnostics(loss, source.data[rows], top=source.data[top], target_return=target_return,
                             guidance_weight=guidance_weight, plan_init=plan_init, plan_bank=plan_bank,
-                            plan_bank_k=plan_bank_k, plan_steps=plan_steps, plan_step_size=plan_step_size, seed=seed)
+                            plan_bank_k=plan_bank_k, plan_bank_start_k=plan_bank_start_k, plan_steps=plan_steps,
+                            plan_step_size=plan_step_size, seed=seed)
 
 
 def main(argv=None) -> int:
@@ -313,6 +326,12 @@ def main(argv=None) -> int:
     p.add_argument("--plan-bank", choices=("fresh", "chains"), default=None,
                    help="with --plan-init posteriors: fresh posteriors of the trajectories near the target, or their "
                         "stored chains (default: the checkpoint's plan_bank)")
+    p.add_argument("--plan-bank-k", type=int, default=None,
+                   help="with --plan-init posteriors: training trajectories nearest the target to draw from "
+                        "(default: the checkpoint's plan_bank_k)")
+    p.add_argument("--plan-bank-start-k", type=int, default=None,
+                   help="with --plan-init posteriors: draw among the N of those whose start is nearest the "
+                        "trajectory's own (default: the checkpoint's plan_bank_start_k; 0: the return alone)")
     p.add_argument("--plan-steps", type=int, default=None,
                    help="planning Langevin steps (default: the checkpoint's plan_langevin_steps); 0 with "
                         "--plan-init chain scores the best training trajectory's own chain")
@@ -338,11 +357,18 @@ def main(argv=None) -> int:
         heldout = split_heldout if heldout is None else heldout
         target = resolve_target(args.target_return, cfg, {"return_max": float(dataset.returns.max())},
                                 dataset.ref_scores)
-        cfg = replace(cfg, plan_init=args.plan_init or cfg.plan_init, plan_bank=args.plan_bank or cfg.plan_bank)
+        cfg = replace(cfg, plan_init=args.plan_init or cfg.plan_init, plan_bank=args.plan_bank or cfg.plan_bank,
+                      plan_bank_k=cfg.plan_bank_k if args.plan_bank_k is None else args.plan_bank_k,
+                      plan_bank_start_k=(cfg.plan_bank_start_k if args.plan_bank_start_k is None
+                                         else args.plan_bank_start_k))
+        if cfg.plan_init != "posteriors" and (args.plan_bank_k is not None or args.plan_bank_start_k is not None):
+            raise ValueError(f"--plan-bank-k and --plan-bank-start-k choose among posteriors: they need "
+                             f"--plan-init posteriors (the plans start from {cfg.plan_init!r})")
         starts = plan_starts(cfg, state["chains"], dataset.returns, loss=loss.eval(), dataset=dataset, targets=[target])
         d = diagnose_dataset(loss, dataset, target_return=target, heldout=heldout, n_traj=args.n_traj,
                              guidance_weight=args.guidance_weight, plan_init=starts["init_chain"],
                              plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k,
+                             plan_bank_start_k=cfg.plan_bank_start_k if starts["plan_bank"] is not None else 0,
                              plan_steps=cfg.plan_langevin_steps if args.plan_steps is None else args.plan_steps,
                              plan_step_size=args.plan_step_size or cfg.plan_step_size)
     except (FileNotFoundError, KeyError, ValueError) as err:

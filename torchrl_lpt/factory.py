@@ -38,6 +38,7 @@ __all__ = [
     "posterior_bank",
     "plan_starts",
     "make_actor",
+    "first_observations",
 ]
 
 # LPTConfig fields that shape the parameters: a resumed run must keep them.
@@ -201,15 +202,28 @@ def best_chain(chains: dict, returns: torch.Tensor) -> torch.Tensor | None:
     return chains["z0_chain"][int(masked.argmax())].clone()
 
 
-def chain_bank(chains: dict, returns: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+def chain_bank(chains: dict, returns: torch.Tensor, first_obs: torch.Tensor | None = None) -> tuple | None:
     """``(z0 [M, *latent_shape], returns [M])``: the stored chains of the trajectories that have one, with
-    their returns -- the ``plan_bank`` of ``plan_init="posteriors"``; None when no chain is stored yet."""
+    their returns -- the ``plan_bank`` of ``plan_init="posteriors"``; None when no chain is stored yet.
+    With ``first_obs`` (``[N, obs_dim]``, the trajectories' first observations, as ``returns``) a third entry, their
+    rows: the bank of ``plan_bank_start_k``."""
     valid = chains["z0_chain_valid"].bool().reshape(-1)
     if tuple(returns.shape) != (len(valid),):
         raise ValueError(f"chain_bank: {len(valid)} chains but returns of shape {tuple(returns.shape)}")
+    if first_obs is not None and (first_obs.ndim != 2 or len(first_obs) != len(valid)):
+        raise ValueError(f"chain_bank: {len(valid)} chains but first_obs of shape {tuple(first_obs.shape)} "
+                         f"(want [{len(valid)}, obs_dim])")
     if not valid.any():
         return None
-    return chains["z0_chain"][valid].clone(), returns[valid].float().clone()
+    bank = chains["z0_chain"][valid].clone(), returns[valid].float().clone()
+    return bank if first_obs is None else (*bank, first_obs[valid].float().clone())
+
+
+def first_observations(dataset, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """``[len(rows), obs_dim]``: the first observation of each trajectory ``rows`` of ``dataset`` (all by default),
+    where :class:`~torchrl_lpt.LPTActor`'s ``plan_bank_start_k`` measures how near an episode starts."""
+    obs = dataset.data["observation"] if rows is None else dataset.data["observation"][rows]
+    return obs[:, 0].reshape(len(obs), -1).float().clone()
 
 
 def nearest_return_rows(returns: torch.Tensor, targets, k: int) -> torch.Tensor:
@@ -222,11 +236,12 @@ def nearest_return_rows(returns: torch.Tensor, targets, k: int) -> torch.Tensor:
 
 
 def posterior_bank(loss: LPTLoss, dataset, targets, k: int = 16, *, n_steps: int = 30,
-                   seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+                   seed: int = 0, starts: bool = False) -> tuple:
     """``(z0 [M, *latent_shape], returns [M])``: fresh posteriors ``z0 ~ p(z0 | tau, y_tau)`` (``n_steps`` Langevin
     steps from noise, the modules as they are now) of the ``k`` trajectories of ``dataset`` whose returns are
     nearest each of ``targets`` (the union, ``M <= k * len(targets)``) -- the ``plan_bank`` of
-    ``plan_init="posteriors"`` with ``plan_bank="fresh"``."""
+    ``plan_init="posteriors"`` with ``plan_bank="fresh"``. ``starts=True`` adds a third entry, the trajectories'
+    first observations ``[M, obs_dim]`` (:func:`first_observations`), for ``plan_bank_start_k``."""
     targets = torch.as_tensor(targets, dtype=torch.float32).reshape(-1)
     if len(targets) == 0 or not torch.isfinite(targets).all():
         raise ValueError(f"posterior_bank: targets must be finite numbers, at least one, got {targets.tolist()}")
@@ -237,7 +252,8 @@ def posterior_bank(loss: LPTLoss, dataset, targets, k: int = 16, *, n_steps: int
     batch = crop_batch(dataset.data[rows].exclude(keys.chain, keys.chain_valid), keys.mask,
                        (keys.observation, keys.action, keys.action_mask, keys.mask))
     z0, _, _ = posterior_chains(loss, batch, n_chains=1, n_steps=n_steps, generator=torch.Generator().manual_seed(seed))
-    return z0[0].detach(), dataset.returns.float()[rows].clone()
+    bank = z0[0].detach(), dataset.returns.float()[rows].clone()
+    return (*bank, first_observations(dataset, rows)) if starts else bank
 
 
 def plan_starts(cfg: LPTConfig, chains: dict, returns: torch.Tensor, *, loss: LPTLoss | None = None,
@@ -247,19 +263,22 @@ def plan_starts(cfg: LPTConfig, chains: dict, returns: torch.Tensor, *, loss: LP
     :func:`~torchrl_lpt.diagnostics.diagnose_dataset`. ``plan_init="chain"``: the best training trajectory's chain;
     ``"posteriors"``: the bank of ``cfg.plan_bank`` -- ``"fresh"`` (:func:`posterior_bank` of the training
     ``dataset`` for ``targets``, with ``loss``) or ``"chains"`` (:func:`chain_bank`)."""
-    bank = None
+    bank, near_start = None, cfg.plan_init == "posteriors" and cfg.plan_bank_start_k > 0
     if cfg.plan_init == "posteriors" and cfg.plan_bank == "chains":
-        bank = chain_bank(chains, returns)
+        if near_start and dataset is None:
+            raise ValueError("plan_starts: plan_bank_start_k draws near the episode's start: pass dataset= (the "
+                             "training data, whose first observations the bank keeps)")
+        bank = chain_bank(chains, returns, first_observations(dataset) if near_start else None)
     elif cfg.plan_init == "posteriors":
         if loss is None or dataset is None or targets is None:
             raise ValueError("plan_starts: plan_bank='fresh' infers the posteriors of the trajectories near the "
                              "targets: pass loss=, dataset= (the training data) and targets=")
-        bank = posterior_bank(loss, dataset, targets, cfg.plan_bank_k)
+        bank = posterior_bank(loss, dataset, targets, cfg.plan_bank_k, starts=near_start)
     return {"init_chain": best_chain(chains, returns) if cfg.plan_init == "chain" else None, "plan_bank": bank}
 
 
 def make_actor(loss: LPTLoss, cfg: LPTConfig, *, target_return: float, guidance_weight: float | None = None,
-               init_chain: torch.Tensor | None = None, plan_bank: tuple[torch.Tensor, torch.Tensor] | None = None,
+               init_chain: torch.Tensor | None = None, plan_bank: tuple | None = None,
                plan_init: str | None = None) -> LPTActor:
     """An eval-mode :class:`LPTActor` sharing the loss module's prior, generator and return head.
 
@@ -275,5 +294,6 @@ def make_actor(loss: LPTLoss, cfg: LPTConfig, *, target_return: float, guidance_
         langevin_steps=cfg.plan_langevin_steps, langevin_step_size=cfg.plan_step_size,
         plan_init=plan_init, init_chain=init_chain if plan_init == "chain" else None,
         plan_bank=plan_bank if plan_init == "posteriors" else None, plan_bank_k=cfg.plan_bank_k,
+        plan_bank_start_k=cfg.plan_bank_start_k if plan_init == "posteriors" else 0,
     )
     return actor.eval()

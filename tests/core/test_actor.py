@@ -108,6 +108,45 @@ def test_posteriors_plan_starts_at_a_bank_row_near_each_envs_target():
     assert torch.equal(actor.state_dict()["bank_returns"], returns)
 
 
+def test_posteriors_near_the_start_plan_the_bank_row_that_started_nearest_in_normalised_units():
+    """plan_bank_start_k: among the k rows nearest the target, the draw is among those whose first observation is
+    nearest the env's, measured in the generator's normalised units (obs_scale 100 on dim 1 makes it count
+    1/100); a replan draws near the observation it replans from."""
+    gen = make_trajectory_generator(3, 1, latent_shape=LATENT, context_length=4, hidden=16, n_layers=1, n_heads=2,
+                                    max_timestep=64, obs_loc=torch.tensor([1.0, 0.0, 0.0]),
+                                    obs_scale=torch.tensor([1.0, 100.0, 1.0]))
+    bank = torch.arange(4.0)[:, None, None].expand(4, *LATENT).clone()
+    returns = torch.tensor([10.0, 10.0, 10.0, 0.0])
+    first = torch.tensor([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [1.0, 40.0, 0.0], [1.0, 0.0, 0.0]])
+    actor = LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=10.0, plan_init="posteriors",
+                     plan_bank=(bank, returns, first), plan_bank_k=3, plan_bank_start_k=1, langevin_steps=0).eval()
+    obs = torch.tensor([[1.0, 0.0, 0.0], [2.6, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    td = TensorDict({"observation": obs, "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
+    out = actor(td)
+    # env 0 starts at (1, 0): raw distances 1 (row 0), 2 (row 1), 40 (row 2), 0 (row 3, but return 0: not among
+    # the k = 3); normalised, row 2 is 0.4 away and nearest. Env 1 (2.6, 0): row 1 (0.4). Env 2 (0.1, 0): row 0.
+    assert out["next", "lpt_z0"][:, 0, 0].tolist() == [2.0, 1.0, 0.0]
+    assert torch.equal(actor.state_dict()["bank_obs"], first)
+    # a replan mid-episode draws near the current observation
+    nxt = out["next"].clone().set("observation", torch.tensor([[0.0, 0.0, 0.0]] * 3))
+    nxt.set("is_init", torch.zeros(3, 1, dtype=torch.bool)).set("lpt_replan", torch.tensor([[True], [False], [False]]))
+    again = actor(nxt)["next", "lpt_z0"][:, 0, 0]
+    assert again.tolist() == [0.0, 1.0, 0.0]  # env 0 now at (0, 0): row 0; the others keep their plans
+    with pytest.raises(ValueError, match="pass observation="):
+        actor.plan(2)
+    with pytest.raises(ValueError, match=r"first_obs \[4, 3\] finite"):
+        LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, plan_init="posteriors",
+                 plan_bank=(bank, returns), plan_bank_start_k=1)
+    with pytest.raises(ValueError, match=r"first_obs \[4, 3\] finite"):
+        LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, plan_init="posteriors",
+                 plan_bank=(bank, returns, first[:, :2]), plan_bank_start_k=1)
+    with pytest.raises(ValueError, match="plan_bank_start_k must be an int >= 0"):
+        LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, plan_init="posteriors",
+                 plan_bank=(bank, returns, first), plan_bank_start_k=-1)
+    with pytest.raises(ValueError, match="with plan_init='posteriors' only"):
+        LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, plan_bank_start_k=2)
+
+
 def test_posteriors_plan_init_refuses_a_bad_bank():
     bank, returns = torch.randn(3, *LATENT), torch.tensor([1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="needs plan_bank"):

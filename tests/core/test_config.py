@@ -45,6 +45,7 @@ def test_overrides_parse_types_and_refuse_bad_input():
     ("return_sigma", 0.0), ("return_weight", -0.25), ("dropout", 1.0), ("weight_decay", -1e-4),
     ("langevin_steps_persistent", -1), ("plan_langevin_steps", -1), ("guidance_weight", -1.0),
     ("guidance_weight_ei", float("nan")), ("plan_bank_k", 0), ("plan_init", "bank"), ("plan_bank", "stored"),
+    ("plan_bank_start_k", -1), ("plan_bank_start_k", 1.5),
 ])
 def test_a_value_out_of_range_is_refused_when_the_config_is_made(field, bad):
     # before any training: a zero sigma divided the return term by zero, a negative planning step count

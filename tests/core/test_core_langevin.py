@@ -136,3 +136,34 @@ def test_nearest_return_starts_draws_among_the_k_nearest_returns():
                        ((bank[:0], returns[:0], y, 1), "bank must be")):
         with pytest.raises(ValueError, match=match):
             nearest_return_starts(*bad)
+
+
+def test_nearest_return_starts_near_the_start_draws_among_the_nearest_starts_of_the_k_nearest_returns():
+    from torchrl_lpt.langevin import nearest_return_starts
+
+    bank = torch.arange(6.0)[:, None].repeat(1, 3)  # row i is all i
+    returns = torch.tensor([0.0, 10.0, 11.0, 12.0, 13.0, 50.0])
+    first = torch.tensor([[0.0, 0.0], [0.0, 0.0], [5.0, 5.0], [1.0, 0.0], [5.0, 4.0], [0.0, 0.1]])  # bank_obs
+    y = torch.full((600,), 11.5)
+    obs = torch.tensor([[0.0, 0.0]] * 300 + [[5.0, 5.0]] * 300)
+    g = torch.Generator().manual_seed(0)
+    rows = nearest_return_starts(bank, returns, y, 4, bank_obs=first, obs=obs, start_k=2, generator=g)[:, 0]
+    # the 4 returns nearest 11.5 are rows 1-4 (row 5 starts at (0, 0.1) but earned 50: never drawn); of those,
+    # the 2 that started nearest (0, 0) are rows 1 (distance 0) and 3 (1), nearest (5, 5) rows 2 (0) and 4 (1)
+    assert set(rows[:300].tolist()) == {1.0, 3.0} and set(rows[300:].tolist()) == {2.0, 4.0}
+    assert 100 < (rows[:300] == 1.0).sum() < 200  # at random among them
+    one = nearest_return_starts(bank, returns, y[:2], 4, bank_obs=first, obs=torch.tensor([[4.9, 4.2], [0.9, 0.1]]),
+                                start_k=1)
+    assert one[:, 0].tolist() == [4.0, 3.0]  # start_k = 1: the nearest start among the k
+    # start_k = 0 ignores the starts; start_k above k: all k
+    plain = nearest_return_starts(bank, returns, y, 4, bank_obs=first, obs=obs, start_k=0,
+                                  generator=torch.Generator().manual_seed(0))
+    assert set(plain[:, 0].tolist()) == {1.0, 2.0, 3.0, 4.0}
+    wide = nearest_return_starts(bank, returns, y, 4, bank_obs=first, obs=obs, start_k=10,
+                                 generator=torch.Generator().manual_seed(0))
+    assert set(wide[:, 0].tolist()) == {1.0, 2.0, 3.0, 4.0}
+    for kw, match in ((dict(start_k=2), "give bank_obs"), (dict(start_k=-1), "start_k must be >= 0"),
+                      (dict(start_k=2, bank_obs=first[:3], obs=obs), "bank_obs must be \\[6, obs_dim\\]"),
+                      (dict(start_k=2, bank_obs=first, obs=obs[:5]), "obs must be \\[600, 2\\]")):
+        with pytest.raises(ValueError, match=match):
+            nearest_return_starts(bank, returns, y, 4, **kw)

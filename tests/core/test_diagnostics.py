@@ -1,6 +1,7 @@
 """Plan diagnostics: zero where the generator cannot see z, clearly positive where the plan is the only cue."""
 import pytest
 import torch
+from tensordict import TensorDict
 
 from test_core_learning import fit, two_mode_dataset
 from torchrl_lpt import LPTLoss
@@ -209,3 +210,36 @@ def test_posterior_bank_holds_fresh_posteriors_of_the_trajectories_nearest_each_
                        (dict(targets=[1.0], k=0), "k and n_steps must be >= 1")):
         with pytest.raises(ValueError, match=match):
             posterior_bank(loss, dataset, **bad)
+
+
+def start_mode_dataset(n=64, T=8):
+    """Every trajectory earns y = 1; the sign of its first observation's dim 0 tells its behaviour (push +0.8 or
+    -0.8), later observations are noise: the return cannot tell a plan which behaviour to play, the start can."""
+    sign = torch.where(torch.arange(n) % 2 == 0, 1.0, -1.0)
+    obs = torch.randn(n, T, 2)
+    obs[:, 0, 0] = 2.0 * sign + 0.1 * torch.randn(n)
+    action = (0.8 * sign[:, None, None] + 0.1 * torch.randn(n, T, 1)).clamp(-1, 1)
+    return TensorDict({"observation": obs, "action": action, "return": 1.0 + 0.05 * torch.randn(n),
+                       "mask": torch.ones(n, T, dtype=torch.bool), "traj_index": torch.arange(n),
+                       "z0_chain": torch.zeros(n, 2, 8), "z0_chain_valid": torch.zeros(n, dtype=torch.bool)}, [n])
+
+
+def test_plans_drawn_near_the_start_reach_the_behaviour_the_return_does_not_tell():
+    from torchrl_lpt.diagnostics import posterior_chains
+
+    torch.manual_seed(0)
+    loss = make_loss(latent_init="default")
+    train = start_mode_dataset()
+    fit(loss, train, steps=150)
+    z0, _, _ = posterior_chains(loss, train.exclude("z0_chain", "z0_chain_valid"), n_chains=1, n_steps=30,
+                                generator=torch.Generator().manual_seed(0))
+    bank = (z0[0].detach(), train["return"], train["observation"][:, 0])
+    held = start_mode_dataset(32)
+    kw = dict(posterior_steps=30, plan_steps=0, plan_bank=bank, plan_bank_k=64, top=held)
+    by_return = plan_diagnostics(loss, held, target_return=1.0, **kw)
+    near = plan_diagnostics(loss, held, target_return=1.0, plan_bank_start_k=4, **kw)
+    # the return draws either behaviour; the start draws the trajectory's own (its 4 nearest starts share its sign)
+    assert near.plan_gain_top > 0.5 * near.posterior_gain_top > 0, near
+    assert near.plan_gain_top > by_return.plan_gain_top + 0.25 * near.posterior_gain_top, (near, by_return)
+    with pytest.raises(ValueError, match="give plan_bank=\\(z0, returns, first_obs\\)"):
+        plan_diagnostics(loss, held, target_return=1.0, plan_bank_start_k=4, **(kw | dict(plan_bank=bank[:2])))

@@ -152,6 +152,23 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     chains = torch.load(tmp_path / "run2" / "seed0" / "checkpoint.pt", weights_only=False)["chains"]
     valid = chains["z0_chain_valid"].bool()
     assert torch.equal(made[-1]["plan_bank"][0], chains["z0_chain"][valid])  # plan_bank=chains: the stored chains
+    # plan_bank_start_k: the bank carries each trajectory's first observation, and the actors draw near the start
+    made.clear()
+    with contextlib.redirect_stdout(io.StringIO()):
+        example.main(no_baselines(tiny_args(root, tmp_path / "run3", "plan_init=posteriors", "plan_bank_k=3",
+                                            "plan_bank_start_k=2")))
+    z0, returns, first = made[-1]["plan_bank"]
+    from torchrl_lpt.checkpoint import load_checkpoint
+    from torchrl_lpt.factory import make_actor as product_make_actor
+    from torchrl_lpt.factory import nearest_return_rows
+
+    rows = nearest_return_rows(train.returns, [float(train.returns.max())], 3)  # the target: data_max
+    assert torch.equal(returns, train.returns.float()[rows])
+    assert torch.equal(first, train.data["observation"][rows, 0])
+    loss3, cfg3, _ = load_checkpoint(tmp_path / "run3" / "seed0" / "checkpoint.pt")
+    assert cfg3.plan_bank_start_k == 2
+    actor = product_make_actor(loss3, cfg3, target_return=float(returns.max()), plan_bank=made[-1]["plan_bank"])
+    assert actor.plan_bank_start_k == 2 and torch.equal(actor.bank_obs, first)
 
 
 def test_diagnostics_cli_sets_the_planning_sampler(smoke, capsys):
@@ -234,6 +251,18 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
     z0, _ = actor.plan(64)
     assert all(any(torch.equal(p, b) for b in bank[0]) for p in z0)
     assert row["plan_z0_norm"] == pytest.approx(float(z0.flatten(1).norm(dim=1).mean()), rel=1e-6)
+    # --plan-bank-start-k 1: each episode plays the posterior of the trajectory, among the k nearest y, that started
+    # nearest its own start (the bank's first observations travel with it)
+    sweep.main(ckpt + ["--targets", "data_max", "--weights", "1", "--episodes", "2", "--plan-steps", "0",
+                       "--plan-init", "posteriors", "--plan-bank-k", "3", "--plan-bank-start-k", "1",
+                       "--out", str(tmp_path / "near.json")])
+    near = json.loads((tmp_path / "near.json").read_text())
+    assert (near["plan_init"], near["plan_bank_k"], near["plan_bank_start_k"]) == ("posteriors", 3, 1)
+    for bad, msg in ((["--plan-bank-start-k", "-1"], "plan_bank_start_k=-1 is invalid"),
+                     (["--plan-init", "chain", "--plan-bank-start-k", "2"], "need --plan-init posteriors")):
+        with pytest.raises(SystemExit):
+            sweep.main(ckpt + ["--episodes", "1"] + bad)
+        assert msg in capsys.readouterr().err
 
 
 @pytest.mark.skipif(not HAS_TRANSFORMERS, reason="the DT baseline needs transformers")
@@ -558,16 +587,7 @@ def test_posterior_plans_play_the_posteriors_of_the_trajectories_nearest_each_ta
     with pytest.raises(SystemExit):
         plans.main([str(path), "--root", str(root), "--plan-steps", "-1"])
     assert "--plan-steps must be >= 0" in capsys.readouterr().err
-    # --near-start: each plan is the bank row whose trajectory started nearest the episode's start
-    starts = torch.tensor([[0.0, 0.0], [5.0, 5.0], [10.0, 10.0]])
-    near = plans.NearStartActor(loss.prior, loss.trajectory_generator, loss.return_head, target_return=0.0,
-                                plan_init="posteriors", plan_bank=(bank, bank_returns), langevin_steps=0,
-                                starts=starts, near=1).eval()
-    obs = torch.zeros(3, train.obs_dim)
-    obs[:, :2] = torch.tensor([[9.0, 11.0], [0.5, -0.2], [4.8, 5.1]])
-    from tensordict import TensorDict
-    td = TensorDict({"observation": obs, "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
-    assert torch.equal(near(td)["next", "lpt_z0"], bank[torch.tensor([2, 0, 1])])
+    # --near-start: the product's plan_bank_start_k (the actor's tests check the draw)
     plans.main([str(path), "--root", str(root), "--targets", "data_max", "--k", "3", "--near-start", "2",
                 "--episodes", "2", "--out", str(tmp_path / "near.json")])
     assert json.loads((tmp_path / "near.json").read_text())["near_start"] == 2
