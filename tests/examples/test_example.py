@@ -130,6 +130,14 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     with pytest.raises(SystemExit):
         diagnose([str(path), "--root", str(root), "--plan-init", "posteriors", "--plan-bank", "stored"])
     assert "invalid choice: 'stored'" in capsys.readouterr().err
+    # --plan-bank-start-k 1, no step: each top trajectory's plan is one of the k stored chains nearest the target
+    assert diagnose([str(path), "--root", str(root), "--n-traj", "4", "--json", "--plan-init", "posteriors",
+                     "--plan-bank", "chains", "--plan-bank-k", "2", "--plan-bank-start-k", "1", "--plan-steps", "0"]) == 0
+    near = json.loads(capsys.readouterr().out)
+    two = bank[0][torch.argsort((bank[1] - near["target_return"]).abs())[:2]].flatten(1).norm(dim=-1)
+    assert float(two.min()) - 1e-4 <= near["plan_z0_norm"] <= float(two.max()) + 1e-4
+    assert diagnose([str(path), "--root", str(root), "--plan-init", "chain", "--plan-bank-start-k", "1"]) == 2
+    assert "need --plan-init posteriors" in capsys.readouterr().err
     # the example, trained with plan_init=posteriors: the actors get a bank of the trajectories near the target
     made = []
     real = example.make_actor
