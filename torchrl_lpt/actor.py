@@ -127,7 +127,7 @@ class LPTActor(TensorDictModuleBase):
         langevin_noise: bool = True,
         plan_init: str = "noise",
         init_chain: torch.Tensor | None = None,
-        plan_bank: tuple[torch.Tensor, torch.Tensor] | None = None,
+        plan_bank: tuple | None = None,
         plan_bank_k: int = 16,
         plan_bank_start_k: int = 0,
         sample: bool | None = None,

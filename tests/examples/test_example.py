@@ -162,9 +162,17 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     assert torch.equal(made[-1]["plan_bank"][0], chains["z0_chain"][valid])  # plan_bank=chains: the stored chains
     # plan_bank_start_k: the bank carries each trajectory's first observation, and the actors draw near the start
     made.clear()
+    diagnosed, real_diagnose = [], example.diagnose_dataset
+
+    def diagnose_spy(*args, **kw):
+        diagnosed.append(kw)
+        return real_diagnose(*args, **kw)
+
+    monkeypatch.setattr(example, "diagnose_dataset", diagnose_spy)
     with contextlib.redirect_stdout(io.StringIO()):
         example.main(no_baselines(tiny_args(root, tmp_path / "run3", "plan_init=posteriors", "plan_bank_k=3",
                                             "plan_bank_start_k=2")))
+    assert diagnosed and all(kw["plan_bank_start_k"] == 2 and len(kw["plan_bank"]) == 3 for kw in diagnosed)
     z0, returns, first = made[-1]["plan_bank"]
     from torchrl_lpt.checkpoint import load_checkpoint
     from torchrl_lpt.factory import make_actor as product_make_actor
