@@ -296,6 +296,11 @@ class LPTActor(TensorDictModuleBase):
                             z0_init=z0_init)
         return z0, self.latent(z0)
 
+    def _start_kw(self, obs: torch.Tensor, idx: torch.Tensor) -> dict:
+        """``plan``'s ``observation=`` for the envs ``idx``, only where the draw needs it (so that a ``plan``
+        overridden with the older ``(n, y, device)`` signature keeps working)."""
+        return {"observation": obs[idx]} if self.plan_bank_start_k else {}
+
     def _normalised(self, observation: torch.Tensor) -> torch.Tensor:
         """Observations in the generator's normalised units (where start distances are measured)."""
         gen = self.generator
@@ -348,7 +353,7 @@ class LPTActor(TensorDictModuleBase):
             episode = state[EPISODE_KEY].reshape(N).clone()
         if is_init.any():
             idx = is_init.nonzero().squeeze(-1)
-            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device, observation=obs[idx])
+            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device, **self._start_kw(obs, idx))
             z0[idx], z[idx] = new_z0, new_z
             if zkv is not None:
                 zkv[idx] = self.kv_cache.latent_kv(new_z)
@@ -364,7 +369,7 @@ class LPTActor(TensorDictModuleBase):
                                  "tensordict was computed under the old plan; use the actor-held cache (default) "
                                  "or kv_cache=False")
             idx = replan.nonzero().squeeze(-1)
-            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device, observation=obs[idx])
+            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device, **self._start_kw(obs, idx))
             z0[idx], z[idx] = new_z0, new_z
             if zkv is not None:
                 zkv[idx] = self.kv_cache.latent_kv(new_z)
