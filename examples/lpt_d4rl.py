@@ -274,7 +274,7 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         # the plan diagnostics as training goes (logged as diag/*): is the posterior collapsing?
         d = diagnose_dataset(loss, dataset, heldout=heldout, target_return=target, plan_init=starts["init_chain"],
                              plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k, n_traj=32, n_top=8,
-                             plan_bank_start_k=cfg.plan_bank_start_k if starts["plan_bank"] is not None else 0,
+                             plan_bank_start_k=cfg.plan_bank_start_k,
                              plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)
         return metrics | {f"diag/{k}": v for k, v in d.to_dict().items() if k != "n_traj"}
 
@@ -302,7 +302,7 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         result.loss, dataset, heldout=heldout, target_return=target,
         guidance_weight=(cfg.guidance_weight, cfg.guidance_weight_ei), plan_init=starts["init_chain"],
         plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k, plan_steps=cfg.plan_langevin_steps,
-        plan_bank_start_k=cfg.plan_bank_start_k if starts["plan_bank"] is not None else 0,
+        plan_bank_start_k=cfg.plan_bank_start_k,
         plan_step_size=cfg.plan_step_size, seed=seed)))
     print(f"seed {seed} plan diagnostics ({'held-out' if heldout is not None else 'training'} trajectories): "
           + diagnostics["LPT"].format())

@@ -39,7 +39,7 @@ from torchrl_lpt.checkpoint import load_checkpoint  # noqa: E402
 from torchrl_lpt.data import TrajectoryDataset  # noqa: E402
 from torchrl_lpt.eval import evaluate  # noqa: E402
 from torchrl_lpt.factory import (  # noqa: E402
-    chain_bank, first_observations, nearest_return_rows, posterior_bank, resolve_target, training_split)
+    chain_bank, nearest_return_rows, posterior_bank, resolve_target, training_split)
 
 
 def main(argv=None):
@@ -90,7 +90,7 @@ def main(argv=None):
     rows = []
     for t, y in targets:
         if args.bank == "fresh":
-            bank, returns = posterior_bank(loss, train, y, args.k)
+            bank, returns, *first = posterior_bank(loss, train, y, args.k, starts=args.near_start is not None)
         else:
             nearest = nearest_return_rows(stored[1], [y], args.k)
             bank, returns = stored[0][nearest], stored[1][nearest]
@@ -98,8 +98,7 @@ def main(argv=None):
         kw = dict(target_return=y, plan_init="posteriors", plan_bank=(bank, returns), plan_bank_k=args.k,
                   langevin_steps=args.plan_steps, langevin_step_size=cfg.plan_step_size)
         if args.near_start is not None:  # the product's start-conditioned draw: the bank's first observations
-            kw.update(plan_bank=(bank, returns, first_observations(train, nearest_return_rows(train.returns, [y], args.k))),
-                      plan_bank_start_k=args.near_start)
+            kw.update(plan_bank=(bank, returns, *first), plan_bank_start_k=args.near_start)
         actor = LPTActor(loss.prior, loss.trajectory_generator, loss.return_head, **kw).eval()
         with torch.no_grad():  # r(U(z)) of the whole bank (drawing from it here would shift the episodes' draws)
             pred = float(loss.predict_return(actor.latent(actor.bank_z0)).mean())

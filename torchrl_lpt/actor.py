@@ -287,7 +287,8 @@ class LPTActor(TensorDictModuleBase):
                 if observation is None:
                     raise ValueError("LPTActor.plan: plan_bank_start_k draws near each plan's start; pass "
                                      "observation= [n, obs_dim]")
-                near = dict(bank_obs=self._normalised(self.bank_obs), obs=self._normalised(observation.reshape(n, -1)),
+                norm = self.generator.normalize_observation
+                near = dict(bank_obs=norm(self.bank_obs), obs=norm(observation.reshape(n, -1).to(self.bank_obs)),
                             start_k=self.plan_bank_start_k)
             z0_init = nearest_return_starts(self.bank_z0, self.bank_returns, y, self.plan_bank_k, **near).to(device)
         with torch.enable_grad():
@@ -300,11 +301,6 @@ class LPTActor(TensorDictModuleBase):
         """``plan``'s ``observation=`` for the envs ``idx``, only where the draw needs it (so that a ``plan``
         overridden with the older ``(n, y, device)`` signature keeps working)."""
         return {"observation": obs[idx]} if self.plan_bank_start_k else {}
-
-    def _normalised(self, observation: torch.Tensor) -> torch.Tensor:
-        """Observations in the generator's normalised units (where start distances are measured)."""
-        gen = self.generator
-        return (observation.to(gen.obs_loc.device).float() - gen.obs_loc) / gen.obs_scale
 
     @torch.no_grad()
     def latent(self, z0: torch.Tensor) -> torch.Tensor:

@@ -165,7 +165,8 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
             (:func:`~torchrl_lpt.langevin.nearest_return_starts`); not with ``plan_init``.
         plan_bank_start_k: with ``N >= 1`` (and a bank ``(z0, returns, first_obs)``), the draw for each top
             trajectory is among the ``N`` of those whose first observation is nearest that trajectory's own first
-            observation (as :class:`~torchrl_lpt.LPTActor` draws for an episode).
+            observation (as :class:`~torchrl_lpt.LPTActor` draws for an episode). Without a bank it has no
+            effect (the plans start from ``plan_init``, as :func:`~torchrl_lpt.factory.make_actor` falls back).
         prior_draws: prior plans per top trajectory; the ``*_gain_top*`` figures are against their mean
             log-likelihood.
         seed: seeds every random draw, so two calls on the same model agree.
@@ -185,7 +186,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         raise ValueError(f"target_return must be finite, got {target_return!r}")
     if plan_init is not None and plan_bank is not None:
         raise ValueError("plan_diagnostics: give plan_init (one start) or plan_bank (starts near each target), not both")
-    if plan_bank_start_k and (plan_bank is None or len(plan_bank) != 3):
+    if plan_bank_start_k and plan_bank is not None and len(plan_bank) != 3:
         raise ValueError("plan_diagnostics: plan_bank_start_k draws near each trajectory's start: give plan_bank="
                          "(z0, returns, first_obs), e.g. factory.posterior_bank(..., starts=True)")
     g = torch.Generator().manual_seed(seed)
@@ -228,10 +229,10 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     y_top = top.get(k.return_).float().reshape(n_top)
 
     near = {}
-    if plan_bank_start_k:  # each top trajectory's plan drawn near its own start, in the generator's units
-        first_top = top.get(k.observation)[:, 0].reshape(n_top, -1).float()
-        near = dict(bank_obs=(plan_bank[2].float() - gen.obs_loc) / gen.obs_scale,
-                    obs=(first_top - gen.obs_loc) / gen.obs_scale, start_k=plan_bank_start_k)
+    if plan_bank_start_k and plan_bank is not None:  # each top trajectory's plan drawn near its own start
+        first_top = top.get(k.observation)[:, 0].reshape(n_top, -1)
+        near = dict(bank_obs=gen.normalize_observation(plan_bank[2]), obs=gen.normalize_observation(first_top),
+                    start_k=plan_bank_start_k)
 
     def plan(targets, w):
         start = None if init is None else init.clone()
@@ -368,7 +369,7 @@ def main(argv=None) -> int:
         d = diagnose_dataset(loss, dataset, target_return=target, heldout=heldout, n_traj=args.n_traj,
                              guidance_weight=args.guidance_weight, plan_init=starts["init_chain"],
                              plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k,
-                             plan_bank_start_k=cfg.plan_bank_start_k if starts["plan_bank"] is not None else 0,
+                             plan_bank_start_k=cfg.plan_bank_start_k,
                              plan_steps=cfg.plan_langevin_steps if args.plan_steps is None else args.plan_steps,
                              plan_step_size=args.plan_step_size or cfg.plan_step_size)
     except (FileNotFoundError, KeyError, ValueError) as err:

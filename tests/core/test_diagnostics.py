@@ -241,5 +241,9 @@ def test_plans_drawn_near_the_start_reach_the_behaviour_the_return_does_not_tell
     # the return draws either behaviour; the start draws the trajectory's own (its 4 nearest starts share its sign)
     assert near.plan_gain_top > 0.5 * near.posterior_gain_top > 0, near
     assert near.plan_gain_top > by_return.plan_gain_top + 0.25 * near.posterior_gain_top, (near, by_return)
+    # without a bank the start has nothing to draw from: the plans are plan_init's, as make_actor falls back
+    plain = dict(posterior_steps=30, plan_steps=0, top=held)
+    assert plan_diagnostics(loss, held, target_return=1.0, plan_bank_start_k=4, **plain) == \
+        plan_diagnostics(loss, held, target_return=1.0, **plain)
     with pytest.raises(ValueError, match="give plan_bank=\\(z0, returns, first_obs\\)"):
         plan_diagnostics(loss, held, target_return=1.0, plan_bank_start_k=4, **(kw | dict(plan_bank=bank[:2])))

@@ -300,7 +300,7 @@ class TrajectoryGenerator(nn.Module):
         if timestep is None:
             timestep = torch.arange(T, device=observation.device)
         t_emb = self.embed_timestep(timestep.clamp(max=self.max_timestep - 1))
-        s = self.embed_state((observation - self.obs_loc) / self.obs_scale) + t_emb
+        s = self.embed_state(self.normalize_observation(observation)) + t_emb
         a = self.embed_action(action)
         if self.training and self.action_token_dropout > 0:
             keep = torch.rand(B, T, 1, device=a.device) >= self.action_token_dropout
@@ -322,6 +322,11 @@ class TrajectoryGenerator(nn.Module):
         if self.squash:
             out = self.action_low + (self.action_high - self.action_low) * (torch.tanh(out) + 1) / 2
         return out
+
+    def normalize_observation(self, observation: torch.Tensor) -> torch.Tensor:
+        """``(observation - obs_loc) / obs_scale`` ``[..., obs_dim]``: the units the generator reads observations in
+        (also where :class:`~torchrl_lpt.LPTActor`'s ``plan_bank_start_k`` measures how near two starts are)."""
+        return (observation - self.obs_loc) / self.obs_scale
 
     def forward(
         self,
