@@ -83,6 +83,14 @@ def methods_of(per_seed: dict) -> list[str]:
             and all(m in v for v in per_seed.values())]
 
 
+def seed_label(seeds: list) -> str:
+    """'seeds 0-9' for a run of consecutive seeds, else 'seeds 0, 2, 5' (a figure title that fits)."""
+    ints = [int(s) for s in seeds]
+    if len(ints) > 2 and ints == list(range(ints[0], ints[-1] + 1)):
+        return f"seeds {ints[0]}-{ints[-1]}"
+    return "seeds " + ", ".join(str(s) for s in ints)
+
+
 def plot(per_seed: dict, meta: dict, path) -> None:
     from torchrl_lpt.plots import score_intervals
 
@@ -90,7 +98,7 @@ def plot(per_seed: dict, meta: dict, path) -> None:
     methods = methods_of(per_seed)
     scores = [[per_seed[s][m]["score"] for s in seeds] for m in methods]
     score_intervals(methods, scores, [bootstrap_ci(x) for x in scores], path,
-                    title=f"{meta['dataset']}, seeds {seeds}, {meta['episodes']} episodes per seed",
+                    title=f"{meta['dataset']}, {seed_label(seeds)}, {meta['episodes']} episodes per seed",
                     xlabel=meta["score_label"])
 
 

@@ -55,6 +55,9 @@ def test_aggregate_merges_runs_by_seed(tmp_path):
     assert "wall time per seed: 10-14 s" in text
     aggregate.plot(per_seed, meta, tmp_path / "p.png")
     assert (tmp_path / "p.png").stat().st_size > 1000
+    # the figure's title names a run of seeds by its ends (ten seeds in a list overflow the title)
+    assert aggregate.seed_label(sorted(per_seed, key=int)) == "seeds 0-4"
+    assert aggregate.seed_label(["0", "2", "5"]) == "seeds 0, 2, 5" and aggregate.seed_label(["3", "4"]) == "seeds 3, 4"
     with pytest.raises(ValueError, match="seed 2 of LPT appears in two runs"):
         aggregate.load([a, b, run("c", [2])])
     # one seed's methods from two runs: a new LPT next to the baselines of an earlier run
