@@ -484,7 +484,8 @@ def main(argv=None) -> dict | None:
               + (f" ({ddp.world_size} ranks of {cfg.batch_size // ddp.world_size})" if ddp else "")
               + f"; target y={target:g}; ref scores {dataset.ref_scores or 'none (raw returns)'}")
     per_seed = {}
-    meta = {"episodes": args.eval_episodes, "train_steps": args.steps or cfg.train_steps, "profile": args.profile,
+    meta = {"episodes": args.eval_episodes, "profile": args.profile,
+            "train_steps": cfg.train_steps if args.steps is None else args.steps,  # --steps 0: LPT left untrained
             "guidance_weight_ei": cfg.guidance_weight_ei, "dataset_steps": int(dataset.lengths.sum()),
             "batch_size": cfg.batch_size,
             "baseline_budgets": {label: (bcfg.train_steps, bcfg.batch_size,

@@ -320,6 +320,17 @@ def test_resume_continues_from_the_checkpoint_step(smoke, tmp_path, capsys):
     assert torch.load(run / "seed0" / "checkpoint.pt", weights_only=False)["step"] == 6
 
 
+def test_zero_steps_leave_lpt_untrained_and_the_table_says_so(smoke, tmp_path):
+    # --steps 0 (a baseline-only run, docs/example.md) trains nothing, and the budget line must say 0, not the default
+    root, _, _ = smoke
+    args = no_baselines(tiny_args(root, tmp_path / "run"))
+    args[args.index("--steps") + 1] = "0"
+    example.main(args + ["--no-plots"])
+    assert torch.load(tmp_path / "run" / "seed0" / "checkpoint.pt", weights_only=False)["step"] == 0
+    assert json.loads((tmp_path / "run" / "results.json").read_text())["train_steps"] == 0
+    assert "LPT 0 x 4 trajectories" in (tmp_path / "run" / "results.md").read_text()
+
+
 def test_resume_refuses_a_checkpoint_of_another_spec(smoke, tmp_path):
     from torchrl_lpt.presets import get_preset
     from torchrl_lpt.data import Episode, TrajectoryDataset
