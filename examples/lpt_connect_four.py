@@ -86,6 +86,8 @@ def parse_args(argv=None):
         p.error(f"overrides must be key=value, got {bad}")
     if args.games < 1 or args.n_envs < 1:
         p.error("--games and --n-envs must be >= 1")
+    if args.train_steps is not None and args.train_steps < 0:
+        p.error(f"--train-steps must be >= 0 (0 leaves LPT untrained), got {args.train_steps}")
     targets = [1.0 if args.target_return is None else args.target_return, *args.sweep_targets]
     outside = [y for y in targets if not -1.0 <= y <= 1.0]
     if outside:
@@ -107,9 +109,10 @@ def make_config(args):
     if args.profile == "small":
         cfg = apply_overrides(cfg, SMALL)
     cfg = apply_overrides(cfg, [o for o in args.overrides if not o.startswith("dt.")])
-    steps = args.train_steps or cfg.train_steps
-    dt_base = dict(DT_BASE, hidden=cfg.hidden, context_length=cfg.context_length, lr=cfg.lr, train_steps=steps,
-                   grad_clip=cfg.grad_clip)
+    if args.train_steps is not None:  # the config carries the budget (0 included) to training, DT and the table
+        cfg = dataclasses.replace(cfg, train_steps=args.train_steps)
+    dt_base = dict(DT_BASE, hidden=cfg.hidden, context_length=cfg.context_length, lr=cfg.lr,
+                   train_steps=cfg.train_steps, grad_clip=cfg.grad_clip)
     return cfg, dt_config(dt_base, [o[3:] for o in args.overrides if o.startswith("dt.")])
 
 
@@ -129,7 +132,7 @@ def outcome(returns: np.ndarray) -> dict:
 
 def run_seed(seed, args, dataset, cfg, dt_cfg, target, out: Path) -> dict:
     t0 = time.perf_counter()
-    result = train(dataset, cfg, steps=args.train_steps, seed=seed, checkpoint=out / f"seed{seed}" / "checkpoint.pt",
+    result = train(dataset, cfg, seed=seed, checkpoint=out / f"seed{seed}" / "checkpoint.pt",
                    progress=not args.quiet)
     train_time = time.perf_counter() - t0
     init = best_chain(result.chains(), dataset.returns)
@@ -208,7 +211,7 @@ def main(argv=None) -> dict:
     target = float(cfg.env_target if args.target_return is None else args.target_return)
     print(f"{dataset!r}\npreset {cfg.name} ({args.profile}): K={cfg.context_length} layers={cfg.n_layers} "
           f"hidden={cfg.hidden} latent={cfg.latent_shape} batch={cfg.batch_size}; target y={target:g}", flush=True)
-    meta = {"profile": args.profile, "games": args.games, "train_steps": args.train_steps or cfg.train_steps,
+    meta = {"profile": args.profile, "games": args.games, "train_steps": cfg.train_steps,
             "dataset_steps": int(dataset.lengths.sum()), "dataset_games": len(dataset),
             "data_seed": args.data_seed, "dt": None if args.no_dt else dataclasses.asdict(dt_cfg)}
     per_seed = {}

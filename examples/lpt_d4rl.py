@@ -282,7 +282,7 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
     # resumes a checkpoint, and around each step logs, evaluates (periodic_eval) and checkpoints; Ctrl-C
     # stops after a whole step, saved. Under torchrun each rank samples its shard and mle_step all-reduces.
     run = TrainingRun(dataset, cfg, steps=args.steps, seed=seed, checkpoint=ckpt, resume=args.resume,
-                      checkpoint_every=max(1, (args.steps or cfg.train_steps) // 10),
+                      checkpoint_every=max(1, lpt_steps(args, cfg) // 10),
                       eval_fn=periodic_eval if args.eval_every else None, eval_every=args.eval_every,
                       logger=make_logger(args.logger, out, f"seed{seed}") if main_rank else None, progress=True,
                       device=args.device, bf16=args.bf16)
@@ -485,7 +485,7 @@ def main(argv=None) -> dict | None:
               + f"; target y={target:g}; ref scores {dataset.ref_scores or 'none (raw returns)'}")
     per_seed = {}
     meta = {"episodes": args.eval_episodes, "profile": args.profile,
-            "train_steps": cfg.train_steps if args.steps is None else args.steps,  # --steps 0: LPT left untrained
+            "train_steps": lpt_steps(args, cfg),
             "guidance_weight_ei": cfg.guidance_weight_ei, "dataset_steps": int(dataset.lengths.sum()),
             "batch_size": cfg.batch_size,
             "baseline_budgets": {label: (bcfg.train_steps, bcfg.batch_size,
@@ -513,6 +513,11 @@ def main(argv=None) -> dict | None:
     print("\n" + table + f"\n\nwall time {meta['wall_time_s']:.0f}s (data to figures; results.json "
           f"wall_time_s); written to {out}/results.md, results.json" + ("" if args.no_plots else ", *.png"))
     return {"table": table, "out": out, "per_seed": per_seed}
+
+
+def lpt_steps(args, cfg) -> int:
+    """LPT's gradient steps: ``--steps``, else the config's (``--steps 0`` is a baseline-only run, LPT untrained)."""
+    return cfg.train_steps if args.steps is None else args.steps
 
 
 def resume_command(argv) -> str:

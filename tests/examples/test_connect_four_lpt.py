@@ -57,6 +57,18 @@ def test_bad_override_is_rejected():
         example.parse_args(["hidden"])
 
 
+def test_train_steps_set_lpt_and_the_matched_dt_and_zero_means_zero(capsys):
+    # --train-steps 0 is a run with LPT untrained: the budget is 0, not the config's default
+    for steps in (0, 7):
+        cfg, dt_cfg = example.make_config(example.parse_args(["--train-steps", str(steps)]))
+        assert cfg.train_steps == steps and dt_cfg.train_steps == steps
+    cfg, dt_cfg = example.make_config(example.parse_args(["--train-steps", "7", "dt.train_steps=3"]))
+    assert (cfg.train_steps, dt_cfg.train_steps) == (7, 3)
+    with pytest.raises(SystemExit):
+        example.parse_args(["--train-steps", "-1"])
+    assert "--train-steps must be >= 0" in capsys.readouterr().err
+
+
 def test_a_target_outside_the_game_outcomes_is_rejected(capsys):
     with pytest.raises(SystemExit):
         example.parse_args(["--sweep-targets", "-1", "2"])
