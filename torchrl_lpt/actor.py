@@ -87,7 +87,9 @@ class LPTActor(TensorDictModuleBase):
         guidance_weight: ``w`` (1 = LPT, > 1 = LPT-EI).
         langevin_steps, langevin_step_size, langevin_noise: the planning sampler's ``N``, ``s``
             (defaults: 20 steps of 0.045, the official code's; see :mod:`torchrl_lpt.langevin`).
-        plan_init: ``"noise"`` (the paper), ``"chain"`` (start from ``init_chain``,
+        plan_init: None (default): the start it is given, as :class:`~torchrl_lpt.config.LPTConfig` (whose default
+            is ``"chain"``) -- ``"chain"`` with ``init_chain``, ``"posteriors"`` with ``plan_bank``,
+            else ``"noise"``. ``"noise"`` (the paper), ``"chain"`` (start from ``init_chain``,
             e.g. the stored chain of the best training trajectory, as the official code does) or
             ``"posteriors"`` (start each plan from a posterior of a training trajectory whose return
             is near the target: ``plan_bank``; see :func:`~torchrl_lpt.langevin.nearest_return_starts`).
@@ -125,7 +127,7 @@ class LPTActor(TensorDictModuleBase):
         langevin_steps: int = PLAN_LANGEVIN_STEPS,
         langevin_step_size: float = OFFICIAL_LANGEVIN_STEP,
         langevin_noise: bool = True,
-        plan_init: str = "noise",
+        plan_init: str | None = None,
         init_chain: torch.Tensor | None = None,
         plan_bank: tuple | None = None,
         plan_bank_k: int = 16,
@@ -152,6 +154,8 @@ class LPTActor(TensorDictModuleBase):
         self._latent_key = latent_key(prior, trajectory_generator, "trajectory_generator")
         gen = self.generator
         self.latent_shape = tuple(gen.latent_shape)
+        if plan_init is None:
+            plan_init = "chain" if init_chain is not None else "posteriors" if plan_bank is not None else "noise"
         if plan_init not in ("noise", "chain", "posteriors"):
             raise ValueError(f"plan_init must be 'noise', 'chain' or 'posteriors', got {plan_init!r}")
         self.register_buffer("bank_z0", None)

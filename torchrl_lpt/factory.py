@@ -13,6 +13,7 @@ examples and the benchmarks.
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import nn
@@ -92,9 +93,31 @@ def make_lpt_modules(spec: dict, cfg: LPTConfig, **generator_kwargs):
         latent_init=cfg.latent_init, action_token_dropout=cfg.action_token_dropout, attention=cfg.attention,
         **generator_kwargs,
     )
+    scale = return_scale(spec, cfg)
+    warn_far_return_scale(scale, spec)
     head = make_return_head(latent, hidden=cfg.return_hidden, sigma=cfg.return_sigma,
-                            return_loc=spec["return_loc"], return_scale=return_scale(spec, cfg))
+                            return_loc=spec["return_loc"], return_scale=scale)
     return prior, gen, head
+
+
+# A return scale this many times larger or smaller than the returns' spread is a slip, not a choice:
+# the return term then either drowns the trajectory term or says nothing about z.
+FAR_RETURN_SCALE = 10.0
+
+
+def warn_far_return_scale(scale: float, spec: dict) -> None:
+    """Warn when the return head's ``scale`` is over :data:`FAR_RETURN_SCALE` times the training returns'
+    standard deviation, or under a :data:`FAR_RETURN_SCALE`-th of it (``spec["return_std"]``, data units)."""
+    std = spec.get("return_std")
+    if not std or not scale:
+        return
+    ratio = scale / std
+    if ratio > FAR_RETURN_SCALE or ratio < 1 / FAR_RETURN_SCALE:
+        warnings.warn(
+            f"return_scale {scale:g} is {ratio:.3g}x the training returns' standard deviation {std:g} "
+            f"(data {spec.get('source', '?')!r}): the return head's sigma (return_sigma, in units of the scale) is "
+            f"then far from the returns' spread. Set return_scale='std' (or a number near {std:.3g}) unless this "
+            "is the paper's setting you mean to reproduce", UserWarning, stacklevel=3)
 
 
 def return_scale(spec: dict, cfg: LPTConfig) -> float:

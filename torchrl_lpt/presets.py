@@ -63,8 +63,8 @@ PRESETS: dict[str, LPTConfig] = {
 }
 PRESETS["kitchen"] = replace(PRESETS["kitchen-mixed"], name="kitchen")
 # Your own maze or locomotion data: the Gym-locomotion table's architecture, target y = the data's best
-# return, return scale and horizon from the dataset (its metadata's return_scale, else 1; the env spec).
-# Set return_scale=... to about the spread of your returns (official: 1000 locomotion, 100 mazes, 1 goals).
+# return, return normalisation and horizon from the dataset (the scale its metadata names, else the
+# returns' mean and std: torchrl_lpt.data.trajectories.return_normalisation; the env spec's horizon).
 PRESETS["generic"] = LPTConfig(name="generic", n_layers=3, n_heads=1, hidden=128, context_length=32, lr=1e-4,
                                env_target=None, max_timestep=1000, return_scale=None, max_episode_steps=None)
 

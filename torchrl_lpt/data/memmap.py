@@ -34,10 +34,9 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage
 
 from .minari_io import refuse_all_zero
-from .references import lpt_return_scale
 from .episode import Episode, check_episode
 from .readers.minari import iter_minari_episodes, load_minari_dataset
-from .trajectories import MIN_STD, TrajectoryDataset, pad_episodes
+from .trajectories import MIN_STD, TrajectoryDataset, pad_episodes, return_normalisation
 
 __all__ = ["save_memmap", "write_memmap", "load_memmap", "minari_to_memmap", "json_value"]
 
@@ -87,7 +86,7 @@ def save_memmap(dataset: TrajectoryDataset, path, *, chunk: int = 256) -> Path:
 
 
 def write_memmap(path, episodes: Callable[[], Iterable[Episode]] | Sequence[Episode], *,
-                 n_actions: int | None = None, source: str = "episodes", return_loc: float = 0.0,
+                 n_actions: int | None = None, source: str = "episodes", return_loc: float | None = None,
                  return_scale: float | None = None, metadata: dict | None = None, chunk: int = 256) -> Path:
     """Pad episodes into a memmap dataset folder without holding more than ``chunk`` of them.
 
@@ -109,7 +108,7 @@ def write_memmap(path, episodes: Callable[[], Iterable[Episode]] | Sequence[Epis
         raise FileExistsError(f"{path} exists; a memmap dataset is written to a new folder (delete it to rewrite)")
     # pass 1: checks, sizes, which per-trajectory keys every episode has, observation moments (Chan's merge)
     first, n, horizon, all_terminated, all_final, nonzero = None, 0, 0, True, True, False
-    count, mean, m2 = 0, None, None
+    count, mean, m2, returns = 0, None, None, []
     for ep in read():
         first = ep if first is None else first
         check_episode(ep, first, f"{source}: trajectory {n}")
@@ -117,6 +116,7 @@ def write_memmap(path, episodes: Callable[[], Iterable[Episode]] | Sequence[Epis
         all_terminated &= ep.terminated is not None
         all_final &= ep.final_observation is not None
         nonzero = nonzero or bool(np.any(ep.observation) or np.any(ep.action))
+        returns.append(float(np.sum(ep.reward)))
         x = np.asarray(ep.observation, dtype=np.float32).astype(np.float64)
         k, mu = len(x), x.mean(0)
         if mean is None:
@@ -136,8 +136,8 @@ def write_memmap(path, episodes: Callable[[], Iterable[Episode]] | Sequence[Epis
     obs_scale = torch.where(torch.from_numpy(std) < MIN_STD, torch.ones(len(std), dtype=torch.float64),
                             torch.from_numpy(std)).float()
     metadata = {**(metadata or {}), "source": source}
-    if return_scale is None:
-        return_scale = metadata.get("return_scale") or lpt_return_scale(source) or 1.0
+    return_loc, return_scale = return_normalisation(returns, source=source, metadata=metadata,
+                                                    return_loc=return_loc, return_scale=return_scale)
 
     # pass 2: the rows, chunk by chunk
     path, tmp = _begin(path)

@@ -22,6 +22,30 @@ __all__ = ["TrajectoryDataset", "MIN_STD", "pad_episodes"]  # the last two: shar
 MIN_STD = 1e-6
 
 
+def return_normalisation(returns, *, source: str, metadata: dict, return_loc: float | None = None,
+                         return_scale: float | None = None) -> tuple[float, float]:
+    """``(return_loc, return_scale)`` for the returns of a dataset: the model uses ``(y - loc) / scale``.
+
+    A ``return_scale`` given wins (``return_loc`` then defaults to 0). Else the scale the data names
+    (``metadata["return_scale"]``, our generators' official LPT scale) or the official LPT scale of its
+    family (maze2d 100, locomotion 1000, ...: the paper's setting, with ``loc`` 0). Else, for data of
+    your own (a collector's output, a replay buffer, a Minari or HDF5 file of another task), the
+    returns' own mean and standard deviation, as the observations are normalised (a constant return:
+    scale 1).
+
+    Args:
+        returns: ``[n_traj]`` the trajectories' returns, data units.
+    """
+    scale = return_scale if return_scale is not None else (metadata.get("return_scale")
+                                                            or lpt_return_scale(source))
+    if scale is not None:
+        return float(0.0 if return_loc is None else return_loc), float(scale)
+    y = torch.as_tensor(np.asarray(returns, dtype=np.float64))
+    std = float(y.std(unbiased=False)) if len(y) > 1 else 0.0
+    loc = float(y.mean()) if return_loc is None else float(return_loc)
+    return loc, (std if std >= MIN_STD else 1.0)
+
+
 class TrajectoryDataset:
     """Trajectory-return pairs ``(tau_i, y_i)``, right-padded to the longest trajectory.
 
@@ -137,16 +161,16 @@ class TrajectoryDataset:
     # --------------------------------------------------------------- constructors
     @classmethod
     def from_episodes(cls, episodes: Sequence[Episode], *, n_actions: int | None = None, source: str = "episodes",
-                      return_loc: float = 0.0, return_scale: float | None = None,
+                      return_loc: float | None = None, return_scale: float | None = None,
                       metadata: dict | None = None) -> "TrajectoryDataset":
         """Pad a list of :class:`~torchrl_lpt.data.episode.Episode`.
 
         Keyword Args:
             n_actions: number of discrete actions (None: continuous).
             source: names the data in error messages and ``metadata["source"]``.
-            return_loc, return_scale: return normalisation; ``return_scale=None``
-                takes ``metadata["return_scale"]``, else the official LPT scale
-                of the dataset family (maze2d 100, locomotion 1000, ...), else 1.
+            return_loc, return_scale: return normalisation (:func:`return_normalisation`); None:
+                ``metadata["return_scale"]``, else the official LPT scale of the dataset family
+                (maze2d 100, locomotion 1000, ...; ``loc`` 0), else the returns' mean and std.
         """
         if not len(episodes):
             raise ValueError(f"{source}: no trajectories (empty dataset)")
@@ -154,8 +178,9 @@ class TrajectoryDataset:
             check_episode(ep, episodes[0], f"{source}: trajectory {i}")
         refuse_all_zero(source, [a for ep in episodes for a in (ep.observation, ep.action)])
         metadata = {**(metadata or {}), "source": source}
-        if return_scale is None:
-            return_scale = metadata.get("return_scale") or lpt_return_scale(source) or 1.0
+        return_loc, return_scale = return_normalisation([float(np.sum(ep.reward)) for ep in episodes],
+                                                        source=source, metadata=metadata, return_loc=return_loc,
+                                                        return_scale=return_scale)
         return cls(pad_episodes(episodes), n_actions=n_actions, return_loc=return_loc, return_scale=return_scale,
                    metadata=metadata)
 

@@ -195,15 +195,17 @@ class TrajectoryGenerator(nn.Module):
             so checkpoints carry them).
         dropout: dropout probability.
         action_std: standard deviation ``sigma_a`` of the Gaussian action likelihood
-            ``N(mu, sigma_a^2 I)`` (continuous only). The paper writes ``I`` (1.0, the
-            default); the official code's energy ``sum (a - mu)^2`` is ``sigma_a^2 = 1/2``.
-            It weighs the trajectory term of the posterior against the prior and the
-            return term: ``1/sigma_a^2`` times the unit-variance gradient.
+            ``N(mu, sigma_a^2 I)`` (continuous only). 0.5 (default, as :class:`~torchrl_lpt.config.LPTConfig`):
+            near the residual action noise of the data. The paper writes ``I`` (1.0); the official
+            code's energy ``sum (a - mu)^2`` is ``sigma_a^2 = 1/2``. It weighs the trajectory term of
+            the posterior against the prior and the return term: ``1/sigma_a^2`` times the
+            unit-variance gradient. With 1.0 and ``latent_init="gpt"`` the generator learned to ignore
+            ``z`` (docs/model.md).
         latent_init: initialisation of the ``z`` pathway (``embed_latent`` and every
-            cross-attention's projections). ``"gpt"`` (default): ``N(0, 0.02)`` like every
-            other linear layer. ``"default"``: PyTorch's default ``nn.Linear`` init, so the
-            cross-attention output starts at the scale of the residual stream instead of
-            ~1e-3 of it, and ``z`` has an influence on the actions from the first step.
+            cross-attention's projections). ``"default"`` (default, as the config): PyTorch's default
+            ``nn.Linear`` init, so the cross-attention output starts at the scale of the residual
+            stream and ``z`` has an influence on the actions from the first step. ``"gpt"``:
+            ``N(0, 0.02)`` like every other linear layer (the paper's code), ~1e-3 of the stream.
         action_token_dropout: during training, the probability that an input action
             token is replaced by its timestep embedding alone (the action is hidden),
             independently per step. The past actions are what lets a strong
@@ -233,8 +235,8 @@ class TrajectoryGenerator(nn.Module):
         obs_loc: torch.Tensor | None = None,
         obs_scale: torch.Tensor | None = None,
         dropout: float = 0.1,
-        action_std: float = 1.0,
-        latent_init: str = "gpt",
+        action_std: float = 0.5,
+        latent_init: str = "default",
         action_token_dropout: float = 0.0,
         attention: str = "auto",
     ):

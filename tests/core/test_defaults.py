@@ -1,0 +1,135 @@
+"""One recommended model everywhere: the module factories' defaults are LPTConfig's, and what they build uses
+its plan; returns are normalised from the data for every source that names no scale of its own."""
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs import GymEnv
+from torchrl.envs.utils import RandomPolicy
+
+from _two_mode import two_mode_dataset
+from torchrl_lpt import LPTLoss
+from torchrl_lpt.config import LPTConfig
+from torchrl_lpt.data import Episode, TrajectoryDataset
+from torchrl_lpt.data.memmap import load_memmap, write_memmap
+from torchrl_lpt.diagnostics import plan_diagnostics
+from torchrl_lpt.eval import keep_num_threads
+from torchrl_lpt.factory import FAR_RETURN_SCALE, dataset_spec, make_lpt_modules
+from torchrl_lpt.modules import make_prior, make_return_head, make_trajectory_generator
+
+
+def _likelihood(gen, head):
+    """What shapes the likelihood and the posterior of z, read off the built modules."""
+    g, h = gen.module, head.module
+    z_weights = [g.embed_latent.weight, *(b.cross.kv.weight for b in g.blocks)]
+    return {
+        "action_std": g.action_std,
+        "action_token_dropout": g.action_token_dropout,
+        "dropout": g.drop.p,
+        "context_length": g.context_length,
+        # PyTorch's init draws U(-1/sqrt(fan_in), 1/sqrt(fan_in)); the paper's code N(0, 0.02)
+        "z_init_default": all(float(w.detach().std()) > 0.04 for w in z_weights),
+        "return_sigma": float(h.sigma),
+    }
+
+
+def test_module_factories_build_what_lptconfig_builds():
+    cfg = LPTConfig()
+    spec = {"obs_dim": 3, "action_dim": 2, "discrete": False, "obs_loc": torch.zeros(3), "obs_scale": torch.ones(3),
+            "return_loc": 0.0, "return_scale": 1.0}
+    torch.manual_seed(0)
+    _, gen_cfg, head_cfg = make_lpt_modules(spec, cfg)
+    torch.manual_seed(0)
+    gen = make_trajectory_generator(3, 2, latent_shape=cfg.latent_shape)  # nothing but the sizes
+    head = make_return_head(cfg.latent_shape)
+    assert _likelihood(gen, head) == _likelihood(gen_cfg, head_cfg)
+    assert _likelihood(gen, head)["z_init_default"] and gen.module.action_std == 0.5
+
+
+def test_the_readme_quick_start_model_uses_its_plan_on_the_two_mode_toy():
+    # The quick start's constructors with their defaults (README: make_prior / make_trajectory_generator /
+    # make_return_head / LPTLoss), trained on a task where only z can tell the mode: K = 1 step, the
+    # observation is noise, the action is +0.8 or -0.8 for the whole trajectory.
+    torch.manual_seed(0)
+    latent = (2, 16)
+    prior = make_prior(latent)
+    generator = make_trajectory_generator(2, 1, latent_shape=latent, context_length=1, hidden=32, n_layers=1,
+                                          max_timestep=8)
+    return_head = make_return_head(latent)
+    loss = LPTLoss(prior, generator, return_head)
+    data = two_mode_dataset(n_traj=64, horizon=6, high_fraction=0.5)
+    rb = data.replay_buffer(32, latent_shape=latent)
+    opt = torch.optim.AdamW(loss.parameters(), lr=1e-3)
+    for _ in range(120):
+        sample = rb.sample()
+        out = loss(sample)
+        (out["loss_action"] + out["loss_return"]).backward()
+        opt.step()
+        opt.zero_grad()
+        loss.write_back_chains(rb, sample, out)
+    held = two_mode_dataset(n_traj=32, horizon=6, high_fraction=0.5, seed=1).data
+    d = plan_diagnostics(loss.eval(), held, target_return=6.0, posterior_steps=30, plan_steps=20)
+    # knowing the mode is worth up to 0.8^2 / (2 * 0.5^2) = 1.28 nats per step against a prior plan
+    assert d.info_gain > 0.1, d
+
+
+def _pendulum_steps(frames=800):
+    with keep_num_threads():
+        env = GymEnv("Pendulum-v1")
+        env.set_seed(0)
+        collector = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=frames, total_frames=frames)
+        batch = next(iter(collector))
+        collector.shutdown()
+        env.close()
+    return batch
+
+
+def test_from_ted_on_a_collectors_output_normalises_the_returns_to_mean_0_std_1():
+    steps = _pendulum_steps()  # 4 episodes of 200 steps, returns around -1000 to -1500
+    data = TrajectoryDataset.from_ted(steps.reshape(-1), traj_key=("collector", "traj_ids"))
+    assert len(data) == 4 and float(data.returns.max()) < -100
+    spec = dataset_spec(data)
+    _, _, head = make_lpt_modules(spec, LPTConfig(return_scale=None))
+    y = head.module.normalize(data.returns)  # the model's units
+    assert abs(float(y.mean())) < 1e-5
+    assert float(y.std(unbiased=False)) == pytest.approx(1.0, rel=1e-5)
+
+
+def _episodes(returns, horizon=4):
+    rng = np.random.default_rng(0)
+    return [Episode(rng.normal(size=(horizon, 2)).astype(np.float32), rng.uniform(-1, 1, (horizon, 1)).astype(np.float32),
+                    np.full(horizon, r / horizon), terminated=False) for r in returns]
+
+
+def test_every_source_without_a_scale_of_its_own_takes_the_returns_mean_and_std(tmp_path):
+    returns = [-300.0, -250.0, -100.0, -50.0]
+    eps = _episodes(returns)
+    mem = load_memmap(write_memmap(tmp_path / "m", eps))
+    for ds in (TrajectoryDataset.from_episodes(eps), mem):
+        assert ds.return_loc == pytest.approx(np.mean(returns), rel=1e-6)
+        assert ds.return_scale == pytest.approx(np.std(returns), rel=1e-6)
+    # a scale given, or the official one of a named family, is kept (the paper's setting, loc 0)
+    given = TrajectoryDataset.from_episodes(eps, return_scale=50.0)
+    assert (given.return_loc, given.return_scale) == (0.0, 50.0)
+    maze = TrajectoryDataset.from_episodes(eps, source="torchrl_lpt/maze2d-umaze-v0")
+    assert (maze.return_loc, maze.return_scale) == (0.0, 100.0)
+    # one return value: no spread to scale by
+    flat = TrajectoryDataset.from_episodes(_episodes([3.0, 3.0]))
+    assert (flat.return_loc, flat.return_scale) == (pytest.approx(3.0), 1.0)
+
+
+def test_a_return_scale_far_from_the_returns_spread_warns_and_one_near_it_does_not():
+    data = TrajectoryDataset.from_episodes(_episodes([-300.0, -250.0, -100.0, -50.0]))  # std 103
+    spec = dataset_spec(data)
+    with pytest.warns(UserWarning, match="return_scale 1 is .*standard deviation"):
+        make_lpt_modules(spec, LPTConfig(return_scale=1.0))
+    with pytest.warns(UserWarning, match="return_scale 100000 is"):
+        make_lpt_modules(spec, LPTConfig(return_scale=1e5))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make_lpt_modules(spec, LPTConfig(return_scale=spec["return_std"] * FAR_RETURN_SCALE * 0.9))
+        make_lpt_modules(spec, LPTConfig(return_scale="std"))
+        make_lpt_modules(spec, LPTConfig(return_scale=None))
