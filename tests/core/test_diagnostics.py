@@ -25,7 +25,7 @@ def trained(loss, steps=150):
 
 
 def test_a_generator_blind_to_z_has_exactly_zero_information_gain():
-    loss = make_loss()
+    loss = make_loss(latent_init="gpt", action_std=1.0)  # the paper's model (exact zeros, no rounding)
     for block in loss.trajectory_generator.module.blocks:  # cut the z pathway: cross-attention adds 0
         torch.nn.init.zeros_(block.cross.proj.weight)
         torch.nn.init.zeros_(block.cross.proj.bias)
@@ -42,7 +42,8 @@ def test_information_gain_is_the_per_step_log_likelihood_difference():
     gen = loss.trajectory_generator.module
     with torch.no_grad():  # independent of step_log_prob: the Gaussian written out
         mu_a, mu_b = (gen(data["observation"], data["action"], z) for z in (z_a, z_b))
-    expected = (-0.5 * (data["action"] - mu_a).pow(2).sum(-1) + 0.5 * (data["action"] - mu_b).pow(2).sum(-1)).mean(-1)
+    c = 0.5 / gen.action_std ** 2
+    expected = (-c * (data["action"] - mu_a).pow(2).sum(-1) + c * (data["action"] - mu_b).pow(2).sum(-1)).mean(-1)
     got = action_log_prob_per_step(loss, data, z_a) - action_log_prob_per_step(loss, data, z_b)
     torch.testing.assert_close(got, expected)
 

@@ -109,7 +109,7 @@ class LossLog:
 def run_steps(name: str, total: int, step_loss: Callable[[int], tuple], optimizer: torch.optim.Optimizer,
               module: nn.Module, *, postfix: dict, fmt: str = ".4f", grad_clip: float | None = None,
               scheduler=None, after_step: Callable[[], None] | None = None, logger=None, log_every: int = 100,
-              progress: bool = True) -> list[dict]:
+              progress: bool = True, callback: Callable[[int], bool] | None = None) -> list[dict]:
     """The training loop every baseline shares (BC, DT, CQL, IQL); returns the history (:class:`LossLog`).
 
     Each of the ``total`` steps: ``loss, terms = step_loss(step)`` (the batch is drawn there), a
@@ -134,6 +134,11 @@ def run_steps(name: str, total: int, step_loss: Callable[[int], tuple], optimize
         if after_step is not None:
             after_step()
         log.add(step, terms)
+        if callback is not None:
+            stop = callback(step + 1)
+            module.train()
+            if stop:
+                break
     bar.close()
     module.eval()
     return log.history

@@ -157,12 +157,13 @@ def bc_loss(net: BCNet, batch: dict) -> torch.Tensor:
 
 
 def train_bc(dataset, cfg: BCConfig | None = None, *, steps: int | None = None, seed: int = 0, logger=None,
-             log_every: int = 100, progress: bool = True) -> BCResult:
+             log_every: int = 100, progress: bool = True, callback=None) -> BCResult:
     """Train BC (or %BC with ``cfg.top_fraction < 1``) on a :class:`~torchrl_lpt.data.TrajectoryDataset`.
 
     Batches of ``cfg.batch_size`` steps drawn uniformly (with replacement) from the
     valid steps of the kept trajectories; Adam. Returns a :class:`BCResult` whose
-    ``policy()`` :func:`~torchrl_lpt.eval.evaluate` runs.
+    ``policy()`` :func:`~torchrl_lpt.eval.evaluate` runs. ``callback(steps_done, result)``: as
+    :func:`~torchrl_lpt.baselines.dt.train_dt`'s.
     """
     cfg = cfg or BCConfig()
     total = check_steps(cfg.train_steps if steps is None else steps)
@@ -183,9 +184,12 @@ def train_bc(dataset, cfg: BCConfig | None = None, *, steps: int | None = None, 
         loss = bc_loss(net, {k: v[idx] for k, v in steps_data.items()})
         return loss, {"train/bc_loss": loss}
 
+    result = BCResult(net=net, cfg=cfg, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, history=[],
+                      wall_time=0.0, n_traj_used=len(traj))
     t0 = time.perf_counter()
     name = "BC" if cfg.top_fraction == 1.0 else f"{cfg.top_fraction:.0%}BC"
-    history = run_steps(name, total, step_loss, optimizer, net, postfix={"loss": "train/bc_loss"}, logger=logger,
-                        log_every=log_every, progress=progress)
-    return BCResult(net=net, cfg=cfg, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, history=history,
-                    wall_time=time.perf_counter() - t0, n_traj_used=len(traj))
+    result.history = run_steps(name, total, step_loss, optimizer, net, postfix={"loss": "train/bc_loss"},
+                               logger=logger, log_every=log_every, progress=progress,
+                               callback=None if callback is None else lambda done: callback(done, result))
+    result.wall_time = time.perf_counter() - t0
+    return result

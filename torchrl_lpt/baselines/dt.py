@@ -364,12 +364,15 @@ def load_dt(source) -> DTResult:
 
 
 def train_dt(dataset, cfg: DTConfig | None = None, *, steps: int | None = None, seed: int = 0, logger=None,
-             log_every: int = 100, progress: bool = True) -> DTResult:
+             log_every: int = 100, progress: bool = True, callback=None) -> DTResult:
     """Train the DT baseline on a :class:`~torchrl_lpt.data.TrajectoryDataset`.
 
     Continuous actions: TorchRL's ``DTLoss`` (L2). Discrete actions: cross-entropy
     (:func:`discrete_dt_loss`), illegal actions masked where the data have ``action_mask``.
     ``cfg.conditioning="rtg"`` reads the dataset's step rewards (``dataset.returns_to_go()``).
+    ``callback(steps_done, result)``, when given, runs after every step with the :class:`DTResult`
+    being trained (its ``policy()`` acts with the current weights); ``True`` stops training there
+    (``run_steps``).
     """
     from torchrl.objectives import DTLoss
 
@@ -397,10 +400,13 @@ def train_dt(dataset, cfg: DTConfig | None = None, *, steps: int | None = None, 
             loss = (per_elem * mask).sum() / mask.sum().clamp_min(1)
         return loss, {"train/dt_loss": loss}
 
+    result = DTResult(actor=actor, cfg=cfg, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, history=[],
+                      wall_time=0.0, discrete=discrete, reward_mode=dataset.reward_mode)
     t0 = time.perf_counter()
-    history = run_steps("DT", total, step_loss, optimizer, loss_module, postfix={"loss": "train/dt_loss"},
-                        grad_clip=cfg.grad_clip, scheduler=scheduler, logger=logger, log_every=log_every,
-                        progress=progress)
+    result.history = run_steps("DT", total, step_loss, optimizer, loss_module, postfix={"loss": "train/dt_loss"},
+                               grad_clip=cfg.grad_clip, scheduler=scheduler, logger=logger, log_every=log_every,
+                               progress=progress,
+                               callback=None if callback is None else lambda done: callback(done, result))
+    result.wall_time = time.perf_counter() - t0
     actor.eval()
-    return DTResult(actor=actor, cfg=cfg, obs_dim=dataset.obs_dim, action_dim=dataset.action_dim, history=history,
-                    wall_time=time.perf_counter() - t0, discrete=discrete, reward_mode=dataset.reward_mode)
+    return result

@@ -1,0 +1,274 @@
+"""Equal compute: LPT against DT-final, DT-RTG and BC given the same training CPU time, with learning curves.
+
+A DT step costs about a tenth of an LPT step, so a comparison at equal gradient steps gives DT a tenth of
+LPT's compute. Here every method gets the same training budget, measured as CPU seconds of its own
+training in the same process (one torch thread; evaluation excluded), which load on shared cores inflates
+far less than wall-clock time. Per seed:
+
+1. LPT trains ``--steps`` steps with the example's config (preset, profile, ``key=value`` overrides:
+   ``examples/lpt_d4rl.py`` builds it); it is evaluated at ``--points`` evenly spaced steps (LPT-EI, and
+   LPT at the end), each point recording the training CPU seconds so far. LPT's last point sets the budget.
+2. Each baseline (``--baseline``, as the example's) trains until its own training CPU time reaches
+   ``--extend`` times that budget (default 1: equal compute), evaluated at the same CPU-time fractions of
+   it; ``dt.``/``bc.`` overrides as the example's (their ``train_steps`` gives way to the steps that fit
+   in the budget, measured by a 25-step probe, and ``--max-steps``).
+3. ``OUT/seed{N}/curves.json`` holds the rows ``{method, point, step, cpu_s, score, success}``; a seed
+   whose file exists is skipped (run it again to continue), so a stopped job loses one seed at most.
+
+Then ``OUT/summary.md`` (the score at equal compute, mean and 95 % bootstrap interval, paired LPT-EI minus
+each baseline, seed by seed) and ``OUT/curves.png`` (score against training CPU seconds, mean over seeds).
+
+    python -m torchrl_lpt.data generate maze2d-umaze-stitch --steps 100000
+    python experiments/equal_compute.py --dataset torchrl_lpt/maze2d-umaze-stitch-v0 --steps 1000 \\
+        --seeds 0 1 2 3 4 --out runs/equal_stitch --baseline dt -- return_sigma=0.1 n_layers=2
+    python experiments/equal_compute.py --summarize runs/equal_stitch      # the table and figure only
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+
+METHODS = {"dt": "DT-final", "dt-rtg": "DT-RTG", "bc": "BC"}
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description="LPT against the baselines at equal training CPU time, with learning "
+                                            "curves (see the module docstring)")
+    p.add_argument("--dataset", default="maze2d-umaze", help="as examples/lpt_d4rl.py --dataset")
+    p.add_argument("--dataset-steps", type=int, default=30_000, help="size of a generated dataset (transitions)")
+    p.add_argument("--steps", type=int, default=1000, help="LPT's gradient steps (its budget)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--points", type=int, default=4, help="evaluations per method along its curve (>= 1)")
+    p.add_argument("--extend", type=float, default=1.0, help="baselines train to this many times LPT's CPU "
+                   "time (> 1 shows where they plateau; the table is read at 1)")
+    p.add_argument("--max-steps", type=int, default=1_000_000, help="a baseline's step cap")
+    p.add_argument("--baseline", action="append", choices=sorted(METHODS), default=[])
+    p.add_argument("--target-return", default="data_max")
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--n-envs", type=int, default=10)
+    p.add_argument("--out", default="runs/equal_compute")
+    p.add_argument("--summarize", metavar="OUT", default=None, help="only write OUT's table and figure")
+    p.add_argument("overrides", nargs="*", help="key=value (LPTConfig), dt.key=value, bc.key=value")
+    args = p.parse_args(argv)
+    for flag, low in (("steps", 1), ("points", 1), ("eval_episodes", 1), ("n_envs", 1), ("max_steps", 1)):
+        if getattr(args, flag) < low:
+            p.error(f"--{flag.replace('_', '-')} must be >= {low}, got {getattr(args, flag)}")
+    if not args.extend >= 1:
+        p.error(f"--extend must be >= 1 (1: equal compute), got {args.extend}")
+    return args
+
+
+class CpuClock:
+    """Training CPU seconds of this process: ``with clock.paused():`` leaves evaluation out."""
+
+    def __init__(self):
+        self.t0, self.off = time.process_time(), 0.0
+
+    def __call__(self) -> float:
+        return time.process_time() - self.t0 - self.off
+
+    def pause(self):
+        return time.process_time()
+
+    def resume(self, since):
+        self.off += time.process_time() - since
+
+
+def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, target, make_env) -> list[dict]:
+    import torch
+
+    from torchrl_lpt.eval import evaluate
+    from torchrl_lpt.factory import make_actor, plan_starts
+    from torchrl_lpt.train import TrainingRun
+
+    eval_kw = dict(episodes=args.eval_episodes, n_envs=args.n_envs, ref_scores=dataset.ref_scores,
+                   max_steps=cfg.max_episode_steps or 1000, seed=seed)
+    rows = []
+
+    def record(method, point, step, cpu, res):
+        rows.append({"method": method, "point": point, "step": step, "cpu_s": cpu, "score": float(res.score),
+                     "success": None if res.success is None else float(res.success.mean())})
+        print(f"seed {seed} {method} point {point}: step {step}, {cpu:.0f} CPU s, score {res.score:.1f}", flush=True)
+
+    # 1. LPT, Algorithm 1 as the example runs it; evaluated at evenly spaced steps
+    at = {round(args.steps * (i + 1) / args.points): i + 1 for i in range(args.points)}
+    run = TrainingRun(dataset, cfg, steps=args.steps, seed=seed, progress=True)
+    clock = CpuClock()
+    for step in run:
+        sample = run.replay_buffer.sample()
+        out = run.posterior(sample)
+        run.mle_step(out, sample)
+        run.write_back_chains(sample, out)
+        if step + 1 in at:
+            cpu, since = clock(), clock.pause()
+            starts = plan_starts(cfg, run.chains(), dataset.returns, loss=run.loss, dataset=dataset, targets=[target])
+            labels = [("LPT-EI", cfg.guidance_weight_ei)] + ([("LPT", cfg.guidance_weight)] if at[step + 1] == args.points
+                                                             else [])
+            for label, w in labels:
+                actor = make_actor(run.loss, cfg, target_return=target, guidance_weight=w, **starts)
+                record(label, at[step + 1], step + 1, cpu, evaluate(actor, make_env, **eval_kw))
+            run.loss.train()
+            clock.resume(since)
+    budget = rows[-1]["cpu_s"]
+
+    # 2. each baseline until its own training CPU time reaches the budget (times --extend)
+    marks = [budget * (i + 1) / args.points for i in range(int(np.ceil(args.points * args.extend)))]
+    for name, bcfg, label, data in ex.baseline_runs(baseline_cfgs, dataset, "dense"):
+        module = ex.BASELINES[name][1]
+        train_fn = getattr(__import__(f"torchrl_lpt.baselines.{module}", fromlist=["_"]), f"train_{module}")
+        todo, clock = list(marks), None
+
+        def callback(done, result, todo=todo, label=label, module=module):
+            nonlocal clock
+            if clock is None:  # from the end of the first step, as LPT's clock starts after its set-up
+                clock = CpuClock()
+            if clock() < todo[0]:
+                return False
+            cpu, since = clock(), clock.pause()
+            policy = result.policy(target) if module == "dt" else result.policy()
+            record(label, len(marks) - len(todo) + 1, done, cpu, evaluate(policy, make_env, **eval_kw))
+            todo.pop(0)
+            clock.resume(since)
+            return not todo
+
+        # the step cap is about what fits in the budget (steps 5-25 of a probe give the CPU cost per step),
+        # 1.5x: DT's warm-up is a fraction of its steps, so an oversized cap would leave it warming up
+        ticks = {}
+        train_fn(data, bcfg, steps=25, seed=seed, progress=False,
+                 callback=lambda done, _: ticks.setdefault(done, time.process_time()) and False)
+        per_step = (ticks[25] - ticks[5]) / 20
+        cap = min(args.max_steps, int(1.5 * budget * args.extend / per_step) + 100)
+        clock = None
+        train_fn(data, bcfg, steps=cap, seed=seed, progress=True, callback=callback)
+    return rows
+
+
+def bootstrap(x, n=10_000, seed=0):
+    x = np.asarray(x, float)
+    if len(x) < 2:
+        return float("nan"), float("nan")
+    means = np.random.default_rng(seed).choice(x, (n, len(x))).mean(1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def summarize(out: Path) -> str:
+    per_seed = {int(f.parent.name[4:]): json.loads(f.read_text()) for f in sorted(out.glob("seed*/curves.json"))}
+    if not per_seed:
+        raise SystemExit(f"{out}: no seed*/curves.json yet")
+    info = json.loads((out / "run.json").read_text())
+    n_points = info["points"]
+    at_budget = {}  # method -> seed -> the row at the budget (point n_points)
+    for seed, rows in per_seed.items():
+        for r in rows:
+            if r["point"] == n_points:
+                at_budget.setdefault(r["method"], {})[seed] = r
+    seeds = sorted(per_seed)
+    lines = [f"# Equal compute: {info['dataset']}, seeds {', '.join(map(str, seeds))}", "",
+             f"Every method trained for LPT's training CPU time ({info['steps']} LPT steps; one torch thread, "
+             f"evaluation excluded); {info['eval_episodes']} episodes per evaluation, target y = {info['target']:g}.",
+             f"Command: `{info['command']}`", "",
+             "| method | score [95 % CI] | success | steps at the budget | training CPU s |",
+             "| --- | --- | --- | --- | --- |"]
+    for method, by_seed in at_budget.items():
+        s = [by_seed[k]["score"] for k in seeds if k in by_seed]
+        succ = [by_seed[k]["success"] for k in seeds if k in by_seed and by_seed[k]["success"] is not None]
+        lo, hi = bootstrap(s)
+        steps = [by_seed[k]["step"] for k in seeds if k in by_seed]
+        cpu = [by_seed[k]["cpu_s"] for k in seeds if k in by_seed]
+        lines.append(f"| {method} | {np.mean(s):.1f} [{lo:.1f}, {hi:.1f}] | "
+                     + (f"{np.mean(succ):.0%}" if succ else "–")
+                     + f" | {min(steps)}–{max(steps)} | {min(cpu):.0f}–{max(cpu):.0f} |")
+    if "LPT-EI" in at_budget:
+        lines += ["", "| paired, seed by seed | difference [95 % CI] | seeds > 0 |", "| --- | --- | --- |"]
+        for method, by_seed in at_budget.items():
+            if method.startswith("LPT"):
+                continue
+            common = [k for k in seeds if k in by_seed and k in at_budget["LPT-EI"]]
+            d = [at_budget["LPT-EI"][k]["score"] - by_seed[k]["score"] for k in common]
+            lo, hi = bootstrap(d)
+            lines.append(f"| LPT-EI − {method} | {np.mean(d):+.1f} [{lo:+.1f}, {hi:+.1f}] | "
+                         f"{sum(x > 0 for x in d)} of {len(d)} |")
+    text = "\n".join(lines) + "\n"
+    (out / "summary.md").write_text(text)
+    _plot(per_seed, out / "curves.png", f"{info['dataset']}: score against training CPU time "
+                                          f"(seeds {seeds[0]}-{seeds[-1]})")
+    return text
+
+
+def _plot(per_seed: dict, path: Path, title: str) -> None:
+    from torchrl_lpt.plots import _pyplot, _save
+
+    plt = _pyplot()
+    curves = {}
+    for rows in per_seed.values():
+        for r in rows:
+            curves.setdefault(r["method"], {}).setdefault(r["point"], []).append((r["cpu_s"], r["score"]))
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for method, points in curves.items():
+        pts = [np.mean(v, 0) for _, v in sorted(points.items())]
+        err = [np.std([s for _, s in v]) / max(1, np.sqrt(len(v))) for _, v in sorted(points.items())]
+        x, y = np.array([p[0] for p in pts]), np.array([p[1] for p in pts])
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=method)
+    budget = np.mean([max(r["cpu_s"] for r in rows if r["method"] == "LPT-EI") for rows in per_seed.values()])
+    ax.axvline(budget, color="grey", ls=":", label="LPT's budget")
+    ax.set_xlabel("training CPU seconds (one thread)")
+    ax.set_ylabel("normalised score (mean ± s.e. over seeds)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    _save(fig, path)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    if args.summarize:
+        print(summarize(Path(args.summarize)))
+        return
+    import torch
+
+    import lpt_d4rl as ex
+    from torchrl_lpt.factory import dataset_spec, resolve_target, return_scale
+    from torchrl_lpt.langevin import check_plan_target
+
+    ex_argv = ["--dataset", args.dataset, "--dataset-steps", str(args.dataset_steps), "--steps", str(args.steps),
+               "--no-plots", *sum((["--baseline", b] for b in args.baseline), []), *args.overrides]
+    ex_args = ex.parse_args(ex_argv)  # the example's checks and config, as its own run would make them
+    ex.check_inputs(ex_args)
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    dataset, dataset_id = ex.load_dataset(ex_args)
+    dataset, _ = dataset.split(ex_args.heldout_fraction, seed=0)  # the example's training part
+    env_spec = dataset.metadata.get("eval_env_spec") or dataset.metadata.get("env_spec")
+    cfg, baseline_cfgs = ex.make_config(ex_args, dataset_id, env_spec)
+    cfg = replace(cfg, train_steps=args.steps)  # TrainingRun's schedule runs over --steps, as the example's
+    target = resolve_target(args.target_return, cfg, {"return_max": float(dataset.returns.max())}, dataset.ref_scores)
+    check_plan_target(target, dataset.return_loc, return_scale(dataset_spec(dataset), cfg))
+    make_env, _ = ex.env_factory(dataset, dataset_id, ex_args.root)
+    info = {"dataset": dataset_id, "steps": args.steps, "points": args.points, "eval_episodes": args.eval_episodes,
+            "target": target, "config": cfg.to_dict(), "command": " ".join(["python experiments/equal_compute.py",
+                                                                            *(argv if argv is not None else sys.argv[1:])])}
+    (out / "run.json").write_text(json.dumps(info, indent=1))
+    for seed in args.seeds:
+        path = out / f"seed{seed}" / "curves.json"
+        if path.exists():
+            print(f"seed {seed}: done ({path}), skipped")
+            continue
+        rows = run_seed(seed, args, ex, dataset, dataset_id, cfg, baseline_cfgs, target, make_env)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(rows, indent=1))
+        tmp.replace(path)
+        torch.set_num_threads(1)  # a batched env's close raises it (TorchRL 0.15); evaluate restores it too
+    print(summarize(out))
+
+
+if __name__ == "__main__":
+    main()
