@@ -224,6 +224,10 @@ def env_factory(dataset: TrajectoryDataset, dataset_id: str, root):
 
         name = dataset.metadata["name"]
         return functools.partial(make_pointmaze_torchrl_env, name), name
+    if dataset.metadata.get("kitchen_tasks"):  # D4RL's kitchen protocol, patched for mujoco 4 (docs/data.md)
+        from torchrl_lpt.envs.kitchen import make_kitchen_torchrl_env
+
+        return functools.partial(make_kitchen_torchrl_env, tuple(dataset.metadata["kitchen_tasks"])), None
     return functools.partial(_minari_eval_env, dataset_id, root), None
 
 

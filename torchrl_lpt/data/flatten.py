@@ -90,18 +90,22 @@ def flatten_transform(space: spaces.Space, out_key: str = "observation"):
     """TorchRL transform giving an env the vector of :func:`flatten_observation`.
 
     For a Dict space: ``CatTensors`` over :func:`observation_keys` (``sort=False``,
-    the leaves deleted) into ``out_key``, then float64 -> float32. For a Box
-    space: only the float32 cast.
+    the leaves deleted) into ``out_key``; where leaves were nested (Kitchen's
+    ``achieved_goal`` / ``desired_goal``), ``RemoveEmptySpecs`` drops the Dicts
+    they leave empty (``ParallelEnv`` refuses empty specs); then float64 -> float32.
+    For a Box space: only the float32 cast.
 
     Returns:
         a ``torchrl.envs.Compose`` to pass to ``TransformedEnv``.
     """
-    from torchrl.envs import CatTensors, Compose, DoubleToFloat
+    from torchrl.envs import CatTensors, Compose, DoubleToFloat, RemoveEmptySpecs
 
     keys = observation_keys(space)
     transforms = []
     if keys:
         in_keys = [path[0] if len(path) == 1 else path for path in keys]
         transforms.append(CatTensors(in_keys=in_keys, out_key=out_key, del_keys=True, sort=False))
+        if any(len(path) > 1 for path in keys):
+            transforms.append(RemoveEmptySpecs())
     transforms.append(DoubleToFloat())
     return Compose(*transforms)

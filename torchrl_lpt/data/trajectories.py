@@ -13,6 +13,7 @@ from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
 from .episode import Episode, check_episode
 from .minari_io import refuse_all_zero
 from .readers import DONE_KEYS, episodes_from_hdf5, episodes_from_minari, episodes_from_ted, load_minari_dataset
+from .readers.kitchen import is_kitchen_dataset, kitchen_metadata
 from .references import d4rl_reference_scores, lpt_return_scale
 from .sampling import CropToLongest, LengthProportionalSampler
 
@@ -170,13 +171,18 @@ class TrajectoryDataset:
             **kwargs: ``return_loc`` / ``return_scale`` of :meth:`from_episodes`.
 
         The dataset's metadata (``ref_min_score`` / ``ref_max_score``, our
-        generator's settings under ``"torchrl_lpt"``) lands in ``metadata``.
+        generator's settings under ``"torchrl_lpt"``) lands in ``metadata``. Franka Kitchen data
+        (Minari's ``D4RL/kitchen/*``) return the number of target tasks completed
+        (:mod:`~torchrl_lpt.data.readers.kitchen`) and carry ``kitchen_tasks`` and D4RL's
+        reference scores 0 / 4.
         """
         dataset = load_minari_dataset(dataset_id, root, download)
         episodes, n_actions = episodes_from_minari(dataset)
         raw = dataset.storage.metadata
         metadata = {k: v for k, v in raw.items() if k not in ("observation_space", "action_space", "torchrl_lpt")}
         metadata.update(raw.get("torchrl_lpt") or {})  # our generator's settings
+        if is_kitchen_dataset(dataset):  # returns are task counts: D4RL's references, the tasks for the eval env
+            metadata.update(kitchen_metadata(dataset))
         return cls.from_episodes(episodes, n_actions=n_actions, source=dataset_id, metadata=metadata, **kwargs)
 
     @classmethod

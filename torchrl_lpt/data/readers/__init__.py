@@ -4,7 +4,9 @@
   :func:`iter_minari_episodes` / :func:`episodes_from_minari`, :func:`dataset_summary`;
 * :mod:`.ted` -- TorchRL's step-wise data: TED tensordicts ``[N]`` / ``[B, T]``, replay buffers,
   storages (:func:`episodes_from_ted`);
-* :mod:`.hdf5` -- D4RL-style HDF5 files (:func:`episodes_from_hdf5`).
+* :mod:`.hdf5` -- D4RL-style HDF5 files (:func:`episodes_from_hdf5`);
+* :mod:`.kitchen` -- what Franka Kitchen data (Minari's ``D4RL/kitchen/*``) need on top of the Minari
+  reader: returns as the number of target tasks completed (:func:`kitchen_task_rewards`).
 
 :class:`~torchrl_lpt.data.TrajectoryDataset` (``from_minari`` / ``from_ted`` / ``from_hdf5``) pads the
 episodes into trajectory-return pairs. A new format: a module here yielding ``Episode``s, and a

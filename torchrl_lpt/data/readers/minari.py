@@ -13,6 +13,7 @@ from ..episode import Episode
 from ..flatten import flatten_observation
 from ..minari_io import dataset_exists, dataset_path, describe, minari_root, missing_dataset_error
 from ._common import continuous, one_hot, refuse_incomplete
+from .kitchen import is_kitchen_dataset, kitchen_task_rewards
 
 __all__ = ["load_minari_dataset", "episodes_from_minari", "iter_minari_episodes", "dataset_summary",
            "format_summary"]
@@ -57,11 +58,17 @@ def iter_minari_episodes(dataset) -> Iterator[Episode]:
     actions become one-hot and ``infos["action_mask"]`` ``[T+1, n]`` becomes
     ``action_mask`` ``[T, n]`` (the post-terminal entry dropped).
 
+    Franka Kitchen data (:func:`~torchrl_lpt.data.readers.kitchen.is_kitchen_dataset`) get the
+    evaluation env's rewards instead of the stored ones, +1 at each target task's first
+    completion (:func:`~torchrl_lpt.data.readers.kitchen.kitchen_task_rewards`), so a
+    trajectory's return is the number of tasks it completed, as D4RL scores kitchen.
+
     Raises ``ValueError`` (after the last episode) if some episodes have no done flag at their end.
     """
     obs_space, act_space = dataset.observation_space, dataset.action_space
     n_actions = int(act_space.n) if isinstance(act_space, spaces.Discrete) else None
     source = f"Minari dataset {dataset.spec.dataset_id!r}"
+    kitchen = is_kitchen_dataset(dataset)
     incomplete = []
     for ep in dataset.iterate_episodes():
         if not (ep.terminations[-1] or ep.truncations[-1]):
@@ -74,7 +81,8 @@ def iter_minari_episodes(dataset) -> Iterator[Episode]:
             action = one_hot(ep.actions, n_actions, source)
             mask = ep.infos.get("action_mask") if ep.infos else None
             mask = None if mask is None else np.asarray(mask, dtype=bool)[: len(action)]
-        yield Episode(obs, action, np.asarray(ep.rewards, dtype=np.float64), mask,
+        reward = kitchen_task_rewards(ep.observations) if kitchen else np.asarray(ep.rewards, dtype=np.float64)
+        yield Episode(obs, action, reward, mask,
                       terminated=bool(ep.terminations[-1]), final_observation=final)
     refuse_incomplete(incomplete, source)
 
@@ -107,7 +115,10 @@ def dataset_summary(dataset_id: str, root=None) -> dict:
 
 
 def _episode_rewards(dataset) -> list[np.ndarray]:
-    """The ``[T]`` rewards of every episode, without decoding observations where the format allows."""
+    """The ``[T]`` rewards of every episode (as the reader gives them), without decoding observations
+    where the format allows."""
+    if is_kitchen_dataset(dataset):  # the rewards come from the goal observations
+        return [ep.reward for ep in iter_minari_episodes(dataset)]
     if dataset.storage.metadata.get("data_format") != "hdf5":
         return [ep.rewards for ep in dataset.iterate_episodes()]
     import h5py
