@@ -85,7 +85,8 @@ def test_rows_shapes_and_return_is_the_completed_task_count(kitchen_root):
     assert not ds.data["terminated"].any()
     batch = ds.replay_buffer(batch_size=3, latent_shape=(4, 16), crop=True).sample()
     assert batch["observation"].shape[-1] == 83 and batch["return"].shape == (3,)
-    assert dataset_summary(DATASET_ID, root)["return"]["max"] == 2.0  # `info` reports the same returns
+    summary = dataset_summary(DATASET_ID, root)  # `python -m torchrl_lpt.data info`: the same returns and refs
+    assert summary["return"]["max"] == 2.0 and (summary["ref_min_score"], summary["ref_max_score"]) == (0.0, 4.0)
 
 
 def test_flattened_key_order(kitchen_root):

@@ -13,7 +13,7 @@ from ..episode import Episode
 from ..flatten import flatten_observation
 from ..minari_io import dataset_exists, dataset_path, describe, minari_root, missing_dataset_error
 from ._common import continuous, one_hot, refuse_incomplete
-from .kitchen import is_kitchen_dataset, kitchen_task_rewards
+from .kitchen import is_kitchen_dataset, kitchen_metadata, kitchen_task_rewards
 
 __all__ = ["load_minari_dataset", "episodes_from_minari", "iter_minari_episodes", "dataset_summary",
            "format_summary"]
@@ -100,6 +100,7 @@ def dataset_summary(dataset_id: str, root=None) -> dict:
     rewards = _episode_rewards(dataset)
     returns, lengths = [float(np.sum(r)) for r in rewards], [len(r) for r in rewards]
     meta = dataset.storage.metadata
+    refs = kitchen_metadata(dataset) if is_kitchen_dataset(dataset) else meta  # kitchen: D4RL's, on task counts
     return {
         "dataset_id": dataset_id,
         "path": str(dataset.storage.data_path.parent),
@@ -108,8 +109,8 @@ def dataset_summary(dataset_id: str, root=None) -> dict:
         "size_mb": float(dataset.storage.get_size()),
         "return": describe(returns),
         "length": describe(lengths),
-        "ref_min_score": meta.get("ref_min_score"),
-        "ref_max_score": meta.get("ref_max_score"),
+        "ref_min_score": refs.get("ref_min_score"),
+        "ref_max_score": refs.get("ref_max_score"),
         "generator": meta.get("torchrl_lpt"),
     }
 
