@@ -81,7 +81,9 @@ def test_rows_shapes_and_return_is_the_completed_task_count(kitchen_root):
     # the stored rewards (tasks at their goal, every step) count task-steps: not the score
     assert [float(ep["rewards"].sum()) for ep in episodes] == [0.0, 7.0, 13.0, 3.0]
     assert ds.metadata["kitchen_tasks"] == sorted(KITCHEN_TASKS["mixed"])
-    assert ds.ref_scores == (0.0, 4.0) and ds.return_scale == 1.0
+    from torchrl_lpt.data.references import D4RL_REF_SCORES
+
+    assert ds.ref_scores == D4RL_REF_SCORES["kitchen"] == (0.0, 4.0) and ds.return_scale == 1.0
     assert not ds.data["terminated"].any()
     batch = ds.replay_buffer(batch_size=3, latent_shape=(4, 16), crop=True).sample()
     assert batch["observation"].shape[-1] == 83 and batch["return"].shape == (3,)

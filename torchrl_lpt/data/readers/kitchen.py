@@ -23,8 +23,6 @@ from typing import Mapping
 import numpy as np
 from gymnasium import spaces
 
-from ..references import D4RL_REF_SCORES
-
 __all__ = ["BONUS_THRESH", "kitchen_tasks", "is_kitchen_dataset", "kitchen_task_rewards", "kitchen_metadata"]
 
 # gymnasium-robotics' franka_kitchen/kitchen_env.py BONUS_THRESH (D4RL's kitchen_envs.py uses the same 0.3).
@@ -89,11 +87,12 @@ def kitchen_task_rewards(observations: Mapping, tasks=None, threshold: float = B
 
 def kitchen_metadata(dataset) -> dict:
     """What a kitchen dataset adds to ``TrajectoryDataset.metadata``: its tasks, how its rewards were made,
-    and D4RL's reference scores (0 / the number of tasks: 4 for every D4RL kitchen dataset). Reference
-    scores stored with the dataset are kept under ``stored_ref_min_score`` / ``stored_ref_max_score``:
-    they may be on the scale of the stored rewards, not of the task count."""
+    and the reference scores of a task count, 0 and the number of target tasks (D4RL's kitchen
+    references, ``infos.py``: 0 / 4, the four target tasks). Reference scores stored with the dataset
+    are kept under ``stored_ref_min_score`` / ``stored_ref_max_score``: they may be on the scale of the
+    stored rewards, not of the task count."""
     tasks = kitchen_tasks(dataset.observation_space)
-    ref_min, ref_max = D4RL_REF_SCORES["kitchen"] if len(tasks) == 4 else (0.0, float(len(tasks)))
+    ref_min, ref_max = 0.0, float(len(tasks))
     meta = dataset.storage.metadata
     out = {"kitchen_tasks": tasks, "reward_relabel": "kitchen_task_completions", "bonus_thresh": BONUS_THRESH,
            "ref_min_score": ref_min, "ref_max_score": ref_max}
