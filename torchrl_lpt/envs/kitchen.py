@@ -87,6 +87,8 @@ def _int_joint_types(mujoco) -> types.SimpleNamespace:
 class _MujocoWithIntJointTypes(types.ModuleType):
     """The real ``mujoco`` module, except that ``mjtJoint`` holds plain ints (same values)."""
 
+    torchrl_lpt_int_joint_types = True  # marks the view, whatever copy of this class made it (module reloads)
+
     def __init__(self, real):
         super().__init__(real.__name__)
         self._real = real
@@ -107,7 +109,7 @@ def patch_mujoco_joint_types() -> bool:
     """
     from gymnasium_robotics.utils import mujoco_utils
 
-    if isinstance(mujoco_utils.mujoco, _MujocoWithIntJointTypes):
+    if getattr(mujoco_utils.mujoco, "torchrl_lpt_int_joint_types", False):
         return True
     if not mujoco_joint_types_broken():
         return False
