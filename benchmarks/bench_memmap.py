@@ -9,7 +9,7 @@ actions: hopper-sized rows, seeded), each measurement a fresh process:
   (two passes, 256 episodes at a time);
 * ``memory``: :meth:`TrajectoryDataset.from_episodes` (the in-memory path of every reader),
   ``replay_buffer(16, "length", latent_shape=(4, 16))``, ``--batches`` samples;
-* ``disk``: :func:`~torchrl_lpt.data.memmap.load_memmap` of the folder, the same buffer, the
+* ``disk``: ``TrajectoryDataset.from_memmap`` of the folder, the same buffer, the
   same samples (a checksum of the sampled observations shows they are equal); also with 0 and
   10 batches, to show what opening the folder reads (nothing) and how the mapped pages grow.
 
@@ -64,7 +64,7 @@ def worker(task: str, folder: Path, spec: dict) -> dict:
 
     torch.set_num_threads(1)
     from torchrl_lpt.data import TrajectoryDataset
-    from torchrl_lpt.data.memmap import load_memmap, write_memmap
+    from torchrl_lpt.data.memmap import write_memmap
 
     base = _status()
     n, horizon = spec["n_traj"], spec["horizon"]
@@ -73,7 +73,7 @@ def worker(task: str, folder: Path, spec: dict) -> dict:
         write_memmap(folder, lambda: _episodes(n, horizon), source="synthetic")
     else:
         ds = TrajectoryDataset.from_episodes(list(_episodes(n, horizon)), source="synthetic") if task == "memory" \
-            else load_memmap(folder)
+            else TrajectoryDataset.from_memmap(folder)
         rb = ds.replay_buffer(16, sampler="length", latent_shape=(4, 16))
         torch.manual_seed(0)
         checksum = 0.0
@@ -117,7 +117,7 @@ def main(argv=None) -> Table | None:
     table.add("baseline (imports)", base, 0.0, results["memory"]["base_anon_mb"], results["memory"]["base_file_mb"],
               "-")
     for task, label in (("write", "write_memmap (streaming)"), ("memory", "in memory (from_episodes)"),
-                        ("disk", "on disk (load_memmap)")):
+                        ("disk", "on disk (from_memmap)")):
         r = results[task]
         table.add(label, r["peak_rss_mb"], r["peak_rss_mb"] - base, r["anon_mb"], r["file_mb"],
                   "-" if r["checksum"] is None else f"{r['checksum']:.6g}")

@@ -4,6 +4,7 @@ A static scan of every ``import`` in ``torchrl_lpt/`` (lazy ones inside function
 edge that closes a cycle fails here before it surprises an import order at run time.
 """
 import ast
+import importlib
 import subprocess
 import sys
 from pathlib import Path
@@ -32,17 +33,9 @@ def _unit(module: str) -> str:
     return parts[1] if len(parts) > 1 else "torchrl_lpt"
 
 
-def _nodes(tree):
-    """Every node but those of a module-level ``__getattr__``: that is where an old import path
-    re-exports what moved up a layer, loaded on first use (never at import, so no cycle)."""
-    for top in tree.body:
-        if not (isinstance(top, ast.FunctionDef) and top.name == "__getattr__"):
-            yield from ast.walk(top)
-
-
 def _imports(path: Path, module: str):
     package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
-    for node in _nodes(ast.parse(path.read_text())):
+    for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             yield from (a.name for a in node.names if a.name.startswith("torchrl_lpt"))
         elif isinstance(node, ast.ImportFrom):
@@ -126,20 +119,48 @@ def test_importing_a_layer_loads_nothing_above_it(package, absent):
     assert out == "[]", f"importing {package} loaded {out}"
 
 
-def test_the_old_paths_are_aliases():
-    from torchrl_lpt import config, presets
+def module_graph() -> dict[str, set[str]]:
+    """``module -> modules it imports`` over the package's modules (lazy imports included; a name imported
+    from a module counts as that module)."""
+    paths = {_module_name(p): p for p in sorted(ROOT.rglob("*.py"))}
+    graph: dict[str, set[str]] = {}
+    for module, path in paths.items():
+        for target in _imports(path, module):
+            while target not in paths and "." in target:
+                target = target.rsplit(".", 1)[0]
+            if target != module and target in paths:
+                graph.setdefault(module, set()).add(target)
+    return graph
 
-    assert config.get_preset is presets.get_preset and config.PRESETS is presets.PRESETS
-    from torchrl_lpt import generators
-    from torchrl_lpt.data.generators import GENERATORS, get_generator, maze2d
 
-    assert GENERATORS is generators.GENERATORS and get_generator is generators.get_generator
-    assert maze2d is generators.maze2d
-    from torchrl_lpt.data import Episode, minari_io, readers, sources
+def test_no_two_modules_import_each_other_even_through_others():
+    graph = module_graph()
+    assert {"torchrl_lpt.data.memmap", "torchrl_lpt.data.trajectories"} <= set(graph)  # the scan sees modules
+    assert _cycle(graph) is None, f"import cycle: {' -> '.join(_cycle(graph))}"
 
-    assert sources.Episode is Episode and sources.episodes_from_ted is readers.episodes_from_ted
-    assert minari_io.load_minari_dataset is readers.minari.load_minari_dataset
-    assert minari_io.dataset_summary is readers.dataset_summary
+
+@pytest.mark.parametrize("old", ["torchrl_lpt.data.sources", "torchrl_lpt.data.generators",
+                                 "torchrl_lpt.envs.connect_four_policies", "torchrl_lpt.envs.connect_four_solver"])
+def test_the_old_import_paths_are_gone(old):
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module(old)
+
+
+def test_no_module_re_exports_what_moved():
+    """No compat shim: no module-level ``__getattr__`` that forwards names, no module replacing itself in
+    ``sys.modules`` (``envs/__init__``'s lazy loader of its own submodules is the one ``__getattr__``)."""
+    for path in sorted(ROOT.rglob("*.py")):
+        text = path.read_text()
+        assert "sys.modules[__name__]" not in text, path
+        tree = ast.parse(text)
+        getattrs = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "__getattr__"]
+        if getattrs:
+            assert _module_name(path) == "torchrl_lpt.envs", f"{path} forwards names through __getattr__"
+    from torchrl_lpt import config, data
+
+    for name in ("PRESETS", "get_preset", "preset_for", "fit_horizon"):
+        assert not hasattr(config, name), name
+    assert not hasattr(data.minari_io, "load_minari_dataset")
 
 
 def test_the_readers_sit_below_the_dataset():
@@ -165,11 +186,8 @@ def test_the_benchmarks_share_common_and_never_import_each_other():
                     f"{path.name} imports {name or '.'}{[a.name for a in node.names]}: shared parts go in common.py"
 
 
-def test_connect_four_is_one_subpackage_and_its_old_module_names_alias_it():
-    import torchrl_lpt.envs.connect_four_policies as old_policies
-    import torchrl_lpt.envs.connect_four_solver as old_solver
+def test_connect_four_is_one_subpackage():
     from torchrl_lpt.envs import connect_four
-    from torchrl_lpt.envs.connect_four import env, policies, solver
+    from torchrl_lpt.envs.connect_four import env
 
-    assert old_solver is solver and old_policies is policies
     assert connect_four.ConnectFourEnv is env.ConnectFourEnv

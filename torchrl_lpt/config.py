@@ -4,8 +4,7 @@
 
 The per-task values (the paper's appendix tables and the official code's settings) are data in
 :mod:`torchrl_lpt.presets` (``PRESETS``, :func:`~torchrl_lpt.presets.get_preset`,
-:func:`~torchrl_lpt.presets.preset_for`, :func:`~torchrl_lpt.presets.fit_horizon`), still importable
-from here, where they used to live.
+:func:`~torchrl_lpt.presets.preset_for`, :func:`~torchrl_lpt.presets.fit_horizon`).
 
 Two conventions to know:
 
@@ -22,9 +21,7 @@ import re
 import typing
 from dataclasses import dataclass, fields, replace
 
-__all__ = ["LPTConfig", "apply_overrides", "parse_value", "parse_overrides",
-           # re-exported from torchrl_lpt.presets (their old home), on first use
-           "PRESETS", "get_preset", "preset_for", "fit_horizon", "env_spec_fields"]
+__all__ = ["LPTConfig", "apply_overrides", "parse_value", "parse_overrides"]
 
 from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS  # noqa: E402  (one definition)
 
@@ -277,15 +274,3 @@ def apply_overrides(cfg: LPTConfig, overrides) -> LPTConfig:
     if isinstance(overrides, dict):
         return _replace_checked(cfg, overrides)
     return _replace_checked(cfg, parse_overrides(LPTConfig, overrides))
-
-
-_MOVED_TO_PRESETS = ("PRESETS", "get_preset", "preset_for", "fit_horizon", "env_spec_fields")
-
-
-def __getattr__(name: str):
-    # the presets import this schema, so they are re-exported lazily (no import cycle)
-    if name in _MOVED_TO_PRESETS:
-        from . import presets
-
-        return getattr(presets, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

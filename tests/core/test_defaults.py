@@ -14,7 +14,7 @@ from _two_mode import two_mode_dataset
 from torchrl_lpt import LPTLoss
 from torchrl_lpt.config import LPTConfig
 from torchrl_lpt.data import Episode, TrajectoryDataset
-from torchrl_lpt.data.memmap import load_memmap, write_memmap
+from torchrl_lpt.data.memmap import write_memmap
 from torchrl_lpt.diagnostics import plan_diagnostics
 from torchrl_lpt.eval import keep_num_threads
 from torchrl_lpt.factory import FAR_RETURN_SCALE, dataset_spec, make_lpt_modules
@@ -107,7 +107,7 @@ def _episodes(returns, horizon=4):
 def test_every_source_without_a_scale_of_its_own_takes_the_returns_mean_and_std(tmp_path):
     returns = [-300.0, -250.0, -100.0, -50.0]
     eps = _episodes(returns)
-    mem = load_memmap(write_memmap(tmp_path / "m", eps))
+    mem = TrajectoryDataset.from_memmap(write_memmap(tmp_path / "m", eps))
     for ds in (TrajectoryDataset.from_episodes(eps), mem):
         assert ds.return_loc == pytest.approx(np.mean(returns), rel=1e-6)
         assert ds.return_scale == pytest.approx(np.std(returns), rel=1e-6)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from torchrl_lpt.data import minari_io
+from torchrl_lpt.data import load_minari_dataset, minari_io
 from torchrl_lpt.envs.connect_four import encode_observation, legal_columns
 from torchrl_lpt.envs.connect_four.solver import play_moves
 from torchrl_lpt.generators import GENERATORS, connect_four, get_generator
@@ -34,7 +34,7 @@ def test_minari_round_trip(dataset):
     root, path = dataset
     ds_id = connect_four.dataset_id()
     assert path == minari_io.dataset_path(ds_id, root)
-    data = minari_io.load_minari_dataset(ds_id, root)
+    data = load_minari_dataset(ds_id, root)
     episodes = list(data.iterate_episodes())
     assert sum(len(ep.rewards) for ep in episodes) >= STEPS and data.total_steps == sum(len(e.rewards) for e in episodes)
     for ep in episodes:
@@ -60,7 +60,7 @@ def test_minari_round_trip(dataset):
 
 def test_episodes_replay_to_the_stored_observations(dataset):
     root, _ = dataset
-    data = minari_io.load_minari_dataset(connect_four.dataset_id(), root)
+    data = load_minari_dataset(connect_four.dataset_id(), root)
     for ep in list(data.iterate_episodes())[:40]:
         cur = mask = 0  # (stones of the player to move, all stones), replayed move by move
         for t, (a, reply) in enumerate(zip(ep.actions, ep.infos["opponent_column"][1:])):
@@ -81,7 +81,7 @@ def test_trajectory_buffer_round_trip(dataset):
     root, _ = dataset
     ds_id = connect_four.dataset_id()
     data = TrajectoryDataset.from_minari(ds_id, root)
-    episodes = list(minari_io.load_minari_dataset(ds_id, root).iterate_episodes())
+    episodes = list(load_minari_dataset(ds_id, root).iterate_episodes())
     assert len(data) == len(episodes) and data.discrete
     assert data.returns.tolist() == [float(ep.rewards[-1]) for ep in episodes]
     assert data.lengths.tolist() == [len(ep.actions) for ep in episodes]

@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from torchrl_lpt.data import TrajectoryDataset, minari_io
+from torchrl_lpt.data import TrajectoryDataset, dataset_summary, load_minari_dataset, minari_io
 from torchrl_lpt.data.references import D4RL_REF_SCORES
 from torchrl_lpt.generators import GENERATORS, get_generator, locomotion
 from torchrl_lpt.generators.sac import SACConfig, export, train
@@ -28,7 +28,7 @@ def policies(tmp_path_factory):
 
 
 def _episodes(dataset_id, root):
-    return list(minari_io.load_minari_dataset(dataset_id, root).iterate_episodes())
+    return list(load_minari_dataset(dataset_id, root).iterate_episodes())
 
 
 def test_all_six_datasets_are_registered():
@@ -63,7 +63,7 @@ def test_medium_has_the_asked_size_and_clean_episode_boundaries(policies, tmp_pa
 def test_medium_metadata_and_env_spec_match_minari_mujoco(policies, tmp_path):
     locomotion.generate("hopper-medium", steps=STEPS, root=tmp_path, policy_dir=policies, n_envs=N_ENVS,
                         progress=False)
-    dataset = minari_io.load_minari_dataset("torchrl_lpt/hopper-medium-v0", tmp_path)
+    dataset = load_minari_dataset("torchrl_lpt/hopper-medium-v0", tmp_path)
     meta = dataset.storage.metadata
     assert (meta["ref_min_score"], meta["ref_max_score"]) == D4RL_REF_SCORES["hopper"]
     assert dataset.spec.env_spec.id == "Hopper-v5" and dataset.spec.env_spec.max_episode_steps == 1000
@@ -116,7 +116,7 @@ def test_schedule_replays_warmup_then_the_snapshot_series():
 
 def test_medium_replay_defaults_to_the_steps_sac_took(policies, tmp_path):
     locomotion.generate("hopper-medium-replay", root=tmp_path, policy_dir=policies, n_envs=N_ENVS, progress=False)
-    dataset = minari_io.load_minari_dataset("torchrl_lpt/hopper-medium-replay-v0", tmp_path)
+    dataset = load_minari_dataset("torchrl_lpt/hopper-medium-replay-v0", tmp_path)
     assert dataset.total_steps == 400  # the tiny run's medium snapshot is at step 400
     schedule = dataset.storage.metadata["torchrl_lpt"]["schedule"]
     assert [(s["first_step"], s["policy"]) for s in schedule] == [
@@ -130,7 +130,7 @@ def test_reuses_an_existing_dataset_unless_forced(policies, tmp_path, capsys):
     locomotion.generate("hopper-medium", steps=STEPS + 1, root=tmp_path, policy_dir=policies, n_envs=N_ENVS,
                         progress=False)
     assert "reusing" in capsys.readouterr().out
-    assert minari_io.dataset_summary("torchrl_lpt/hopper-medium-v0", tmp_path)["total_steps"] == STEPS
+    assert dataset_summary("torchrl_lpt/hopper-medium-v0", tmp_path)["total_steps"] == STEPS
 
 
 def test_bad_input_is_refused_before_any_work(policies, tmp_path):
@@ -166,7 +166,7 @@ def test_the_shipped_policies_generate_both_datasets(env, tmp_path):
     assert index["medium_eval_return"] >= index["medium_return"] == pytest.approx(expert / 3, rel=1e-3)
     for name in (f"{env}-medium", f"{env}-medium-replay"):
         locomotion.generate(name, steps=200, root=tmp_path, progress=False)
-        assert minari_io.dataset_summary(locomotion.dataset_id(name), tmp_path)["total_steps"] == 200
+        assert dataset_summary(locomotion.dataset_id(name), tmp_path)["total_steps"] == 200
     schedule = minari_io.read_metadata(f"torchrl_lpt/{env}-medium-replay-v0", tmp_path)["torchrl_lpt"]["schedule"]
     assert schedule[0]["policy"] == "uniform random" and len(schedule) > 2
 

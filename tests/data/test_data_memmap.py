@@ -9,7 +9,7 @@ import torch
 from torchrl_lpt import write_back_chains
 from torchrl_lpt.presets import get_preset
 from torchrl_lpt.data import Episode, TrajectoryDataset, write_minari_dataset
-from torchrl_lpt.data.memmap import json_value, load_memmap, minari_to_memmap, write_memmap
+from torchrl_lpt.data.memmap import json_value, minari_to_memmap, write_memmap
 from torchrl_lpt.train import train
 
 CFG = get_preset("maze2d-umaze", hidden=16, n_heads=2, latent_dim=8, batch_size=3, langevin_steps=2, prior="mlp")
@@ -61,7 +61,7 @@ def test_chains_write_back_into_a_disk_buffer_and_the_files_stay_as_written(tmp_
     assert rows["z0_chain_valid"].all()
     for i, row in zip(sample["index"].tolist(), rows["z0_chain"]):
         assert any(torch.equal(row, z) for z in z0[sample["index"] == i])
-    again = load_memmap(tmp_path / "toy")  # the chains live in memory, not in the dataset folder
+    again = TrajectoryDataset.from_memmap(tmp_path / "toy")  # the chains live in memory, not in the dataset folder
     assert "z0_chain" not in again.data.keys()
 
 
@@ -86,7 +86,7 @@ def test_streaming_writer_equals_from_episodes(tmp_path, terminated):
         return iter(eps)
 
     path = write_memmap(tmp_path / "toy", read, source="toy", metadata={"note": np.float32(1.5)}, chunk=2)
-    disk = load_memmap(path)
+    disk = TrajectoryDataset.from_memmap(path)
     assert len(reads) == 2 and ("terminated" in disk.data.keys()) == terminated
     assert disk.metadata["note"] == 1.5
     assert_same_dataset(mem, disk, exact_stats=False)
@@ -102,7 +102,7 @@ def test_minari_files_stream_into_a_disk_dataset(tmp_path):
     write_minari_dataset("test/disk-v0", eps, root=tmp_path / "minari", observation_space=gym.spaces.Box(-9, 9, (6,)),
                          action_space=gym.spaces.Discrete(4))
     mem = TrajectoryDataset.from_minari("test/disk-v0", root=tmp_path / "minari")
-    disk = load_memmap(minari_to_memmap("test/disk-v0", tmp_path / "disk", root=tmp_path / "minari", chunk=2))
+    disk = TrajectoryDataset.from_memmap(minari_to_memmap("test/disk-v0", tmp_path / "disk", root=tmp_path / "minari", chunk=2))
     assert disk.discrete and disk.n_actions == 4
     assert_same_dataset(mem, disk, exact_stats=False)
 
@@ -116,7 +116,7 @@ def test_disk_datasets_refuse_to_overwrite_and_name_what_is_missing(tmp_path):
         write_memmap(tmp_path / "toy", episodes(), source="toy")
     (tmp_path / "cut.tmp").mkdir()  # a write killed before its rename
     with pytest.raises(FileNotFoundError, match=r"cut is not a torchrl_lpt memmap dataset.*cut\.tmp next to it"):
-        load_memmap(tmp_path / "cut")
+        TrajectoryDataset.from_memmap(tmp_path / "cut")
     with pytest.raises(ValueError, match="no trajectories"):
         write_memmap(tmp_path / "empty", [], source="toy")
     assert not (tmp_path / "empty").exists()

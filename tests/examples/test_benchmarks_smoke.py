@@ -28,7 +28,7 @@ def test_memmap_benchmark_samples_the_same_rows_from_disk_and_memory():
 
     table = bench_memmap(["--n-traj", "20", "--horizon", "30", "--batches", "2"])
     checksums = {row[0]: row[-1] for row in table.rows}
-    assert checksums["in memory (from_episodes)"] == checksums["on disk (load_memmap)"] != "-"
+    assert checksums["in memory (from_episodes)"] == checksums["on disk (from_memmap)"] != "-"
 
 
 @pytest.mark.slow

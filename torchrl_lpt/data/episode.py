@@ -1,4 +1,5 @@
-"""``Episode``: one trajectory as every reader yields it, and the check a dataset makes of it.
+"""``Episode``: one trajectory as every reader yields it, the check a dataset makes of it, and the padding
+and normalisation statistics that turn episodes into trajectory-return rows.
 
 The readers (:mod:`torchrl_lpt.data.readers`) end in lists of :class:`Episode`;
 :class:`~torchrl_lpt.data.TrajectoryDataset` and :mod:`~torchrl_lpt.data.memmap` pad them into
@@ -8,11 +9,42 @@ transitions); LPT reads only their sum.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
+import torch
+from tensordict import TensorDict
 
-__all__ = ["Episode", "check_episode"]
+from .references import lpt_return_scale
+
+__all__ = ["Episode", "check_episode", "pad_episodes", "return_normalisation", "MIN_STD"]
+
+MIN_STD = 1e-6
+
+
+def return_normalisation(returns, *, source: str, metadata: dict, return_loc: float | None = None,
+                         return_scale: float | None = None) -> tuple[float, float]:
+    """``(return_loc, return_scale)`` for the returns of a dataset: the model uses ``(y - loc) / scale``.
+
+    A ``return_scale`` given wins (``return_loc`` then defaults to 0). Else the scale the data names
+    (``metadata["return_scale"]``, our generators' official LPT scale) or the official LPT scale of its
+    family (maze2d 100, locomotion 1000, ...: the paper's setting, with ``loc`` 0). Else, for data of
+    your own (a collector's output, a replay buffer, a Minari or HDF5 file of another task), the
+    returns' own mean and standard deviation, as the observations are normalised (a constant return:
+    scale 1).
+
+    Args:
+        returns: ``[n_traj]`` the trajectories' returns, data units.
+    """
+    scale = return_scale if return_scale is not None else (metadata.get("return_scale")
+                                                            or lpt_return_scale(source))
+    if scale is not None:
+        return float(0.0 if return_loc is None else return_loc), float(scale)
+    y = torch.as_tensor(np.asarray(returns, dtype=np.float64))
+    std = float(y.std(unbiased=False)) if len(y) > 1 else 0.0
+    loc = float(y.mean()) if return_loc is None else float(return_loc)
+    return loc, (std if std >= MIN_STD else 1.0)
+
 
 
 class Episode(NamedTuple):
@@ -63,3 +95,40 @@ def check_episode(ep: Episode, first: Episode, where: str) -> None:
     if ep.final_observation is not None and np.shape(ep.final_observation) != ep.observation.shape[1:]:
         raise ValueError(f"{where}: final_observation has shape {np.shape(ep.final_observation)}, "
                          f"expected the observation's {ep.observation.shape[1:]}")
+
+
+def pad_episodes(episodes: Sequence[Episode], horizon: int | None = None) -> TensorDict:
+    """Right-pad episodes into the ``[n_traj, H_max]`` tensordict of the contract (``H_max``: ``horizon``
+    or the longest of them)."""
+    n = len(episodes)
+    horizon = max(len(ep.reward) for ep in episodes) if horizon is None else horizon
+    lengths = np.array([len(ep.reward) for ep in episodes], dtype=np.int64)
+    valid = np.arange(horizon)[None, :] < lengths[:, None]  # [n, H]
+
+    def stack(field: str, dtype) -> torch.Tensor:
+        first = getattr(episodes[0], field)
+        out = np.zeros((n, horizon, *first.shape[1:]), dtype=dtype)
+        out[valid] = np.concatenate([getattr(ep, field) for ep in episodes])
+        return torch.from_numpy(out)
+
+    data = TensorDict(
+        {
+            "observation": stack("observation", np.float32),
+            "action": stack("action", np.float32),
+            "reward": stack("reward", np.float32),
+            "return": torch.tensor([ep.reward.sum() for ep in episodes], dtype=torch.float32),
+            "mask": torch.from_numpy(valid),
+            "length": torch.from_numpy(lengths),
+            "traj_index": torch.arange(n),
+        },
+        batch_size=[n],
+    )
+    if episodes[0].action_mask is not None:
+        data["action_mask"] = stack("action_mask", bool)
+    # per-trajectory facts for the baselines, kept only where every trajectory has them
+    if all(ep.terminated is not None for ep in episodes):
+        data["terminated"] = torch.tensor([bool(ep.terminated) for ep in episodes])
+    if all(ep.final_observation is not None for ep in episodes):
+        data["final_observation"] = torch.from_numpy(np.stack([ep.final_observation for ep in episodes])
+                                                     .astype(np.float32))
+    return data

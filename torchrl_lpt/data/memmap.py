@@ -9,7 +9,7 @@ statistics, metadata)::
     PATH/trajectories/   observation.memmap, action.memmap, mask.memmap, ..., meta.json
     PATH/dataset.json
 
-:func:`load_memmap` opens it without reading the rows: the replay buffer
+:meth:`TrajectoryDataset.from_memmap <torchrl_lpt.data.TrajectoryDataset.from_memmap>` opens it without reading the rows: the replay buffer
 (:meth:`~torchrl_lpt.data.TrajectoryDataset.replay_buffer`) is the same ``TensorStorage``
 over the memory-mapped tensordict, so a batch reads its own rows from disk (through the
 page cache) and nothing else; the chain columns it adds are in memory
@@ -34,11 +34,10 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage
 
 from .minari_io import refuse_all_zero
-from .episode import Episode, check_episode
+from .episode import MIN_STD, Episode, check_episode, pad_episodes, return_normalisation
 from .readers.minari import iter_minari_episodes, load_minari_dataset
-from .trajectories import MIN_STD, TrajectoryDataset, pad_episodes, return_normalisation
 
-__all__ = ["save_memmap", "write_memmap", "load_memmap", "minari_to_memmap", "json_value"]
+__all__ = ["save_memmap", "write_memmap", "read_memmap", "minari_to_memmap", "json_value"]
 
 FORMAT_VERSION = 1
 _ROWS, _INFO = "trajectories", "dataset.json"
@@ -73,7 +72,7 @@ def _info(n_actions, return_loc, return_scale, metadata, obs_loc, obs_scale) -> 
             "metadata": metadata, "obs_loc": [float(x) for x in obs_loc], "obs_scale": [float(x) for x in obs_scale]}
 
 
-def save_memmap(dataset: TrajectoryDataset, path, *, chunk: int = 256) -> Path:
+def save_memmap(dataset, path, *, chunk: int = 256) -> Path:
     """Write ``dataset`` (rows, normalisation, metadata) to the new folder ``path``, ``chunk`` rows at a time."""
     path, tmp = _begin(path)
     storage = LazyMemmapStorage(len(dataset), scratch_dir=tmp / _ROWS, existsok=True)
@@ -167,7 +166,7 @@ def write_memmap(path, episodes: Callable[[], Iterable[Episode]] | Sequence[Epis
 
 def minari_to_memmap(dataset_id: str, path, root=None, *, chunk: int = 256, **kwargs) -> Path:
     """Stream a local Minari dataset into a memmap dataset folder (the episodes are read from its files
-    ``chunk`` at a time, twice); ``**kwargs`` as :func:`write_memmap`. Read it with :func:`load_memmap`."""
+    ``chunk`` at a time, twice); ``**kwargs`` as :func:`write_memmap`. Open it with ``TrajectoryDataset.from_memmap``."""
     dataset = load_minari_dataset(dataset_id, root)
     space = dataset.action_space
     n_actions = int(space.n) if isinstance(space, spaces.Discrete) else None
@@ -178,8 +177,11 @@ def minari_to_memmap(dataset_id: str, path, root=None, *, chunk: int = 256, **kw
                         metadata=metadata, chunk=chunk, **kwargs)
 
 
-def load_memmap(path) -> TrajectoryDataset:
-    """The dataset in the folder ``path``, its rows left on disk (memory-mapped, read as they are indexed)."""
+def read_memmap(path) -> tuple[TensorDict, dict]:
+    """The rows of the dataset folder ``path``, left on disk (memory-mapped, read as they are indexed), and
+    its statistics and metadata (``n_actions``, ``return_loc`` / ``return_scale``, ``obs_loc`` / ``obs_scale``,
+    ``metadata``). :meth:`TrajectoryDataset.from_memmap <torchrl_lpt.data.TrajectoryDataset.from_memmap>`
+    makes them a dataset."""
     path = Path(path)
     info_file = path / _INFO
     if not info_file.is_file() or not (path / _ROWS / "meta.json").is_file():
@@ -191,7 +193,4 @@ def load_memmap(path) -> TrajectoryDataset:
     if info.get("version", FORMAT_VERSION) > FORMAT_VERSION:
         raise ValueError(f"{path} has memmap format version {info['version']}; this torchrl_lpt reads "
                          f"version {FORMAT_VERSION} and older")
-    data = TensorDict.load_memmap(path / _ROWS)
-    return TrajectoryDataset(data, n_actions=info["n_actions"], return_loc=info["return_loc"],
-                             return_scale=info["return_scale"], metadata=info["metadata"],
-                             obs_loc=torch.tensor(info["obs_loc"]), obs_scale=torch.tensor(info["obs_scale"]))
+    return TensorDict.load_memmap(path / _ROWS), info

@@ -286,16 +286,3 @@ def describe(values) -> dict:
     """``mean``, ``std``, ``min``, ``max`` of a sequence of numbers."""
     v = np.asarray(values, dtype=np.float64)
     return {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()), "max": float(v.max())}
-
-
-# The reading side moved to readers/minari.py; these old names stay importable from here, loaded on first
-# use (readers.minari imports this module, so a plain import would be a cycle).
-_MOVED = {"load_minari_dataset", "dataset_summary", "format_summary"}
-
-
-def __getattr__(name: str):
-    if name in _MOVED:
-        from .readers import minari
-
-        return getattr(minari, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

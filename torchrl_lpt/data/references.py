@@ -56,6 +56,8 @@ LPT_RETURN_SCALES: dict[str, float] = {
     "maze2d": 100.0,
     "kitchen": 1.0,
 }
+# Minari's names of those families (D4RL/pointmaze/... is D4RL's maze2d).
+_FAMILY_ALIASES = {"pointmaze": "maze2d"}
 
 
 def normalized_score(returns, ref_min: float, ref_max: float):
@@ -97,7 +99,11 @@ def d4rl_reference_scores(name: str) -> tuple[float, float]:
 def lpt_return_scale(name: str) -> float | None:
     """The official LPT return scale for a dataset name (``None`` if its family is unknown).
 
-    ``"maze2d-medium"``, ``"torchrl_lpt/maze2d-medium-v0"``, ``"hopper-medium-v2"`` ... .
+    ``"maze2d-medium"``, ``"torchrl_lpt/maze2d-medium-v0"``, ``"hopper-medium-v2"``, and Minari ids that name
+    the family in their path (``"D4RL/kitchen/mixed-v2"``, ``"D4RL/pointmaze/large-v2"``, ``"mujoco/hopper/medium-v0"``).
     """
     key = _longest_prefix(name, LPT_RETURN_SCALES)
+    if key is None:  # a Minari id names the family in its path: D4RL/kitchen/mixed-v2, mujoco/hopper/medium-v0
+        parts = [_FAMILY_ALIASES.get(part, part) for part in name.lower().split("/")[:-1]]
+        key = next((part for part in reversed(parts) if part in LPT_RETURN_SCALES), None)
     return None if key is None else LPT_RETURN_SCALES[key]

@@ -10,41 +10,16 @@ from tensordict import TensorDict
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import RandomSampler, Sampler
 
-from .episode import Episode, check_episode
+from .episode import MIN_STD, Episode, check_episode, pad_episodes, return_normalisation
 from .minari_io import refuse_all_zero
 from .readers import DONE_KEYS, episodes_from_hdf5, episodes_from_minari, episodes_from_ted, load_minari_dataset
 from .readers.kitchen import is_kitchen_dataset, kitchen_metadata
-from .references import d4rl_reference_scores, lpt_return_scale
+from .references import d4rl_reference_scores
 from .sampling import CropToLongest, LengthProportionalSampler
 
 __all__ = ["TrajectoryDataset", "MIN_STD", "pad_episodes"]  # the last two: shared with data.memmap
 
 # A feature whose std is below this is constant in the data: it is centred, not scaled.
-MIN_STD = 1e-6
-
-
-def return_normalisation(returns, *, source: str, metadata: dict, return_loc: float | None = None,
-                         return_scale: float | None = None) -> tuple[float, float]:
-    """``(return_loc, return_scale)`` for the returns of a dataset: the model uses ``(y - loc) / scale``.
-
-    A ``return_scale`` given wins (``return_loc`` then defaults to 0). Else the scale the data names
-    (``metadata["return_scale"]``, our generators' official LPT scale) or the official LPT scale of its
-    family (maze2d 100, locomotion 1000, ...: the paper's setting, with ``loc`` 0). Else, for data of
-    your own (a collector's output, a replay buffer, a Minari or HDF5 file of another task), the
-    returns' own mean and standard deviation, as the observations are normalised (a constant return:
-    scale 1).
-
-    Args:
-        returns: ``[n_traj]`` the trajectories' returns, data units.
-    """
-    scale = return_scale if return_scale is not None else (metadata.get("return_scale")
-                                                            or lpt_return_scale(source))
-    if scale is not None:
-        return float(0.0 if return_loc is None else return_loc), float(scale)
-    y = torch.as_tensor(np.asarray(returns, dtype=np.float64))
-    std = float(y.std(unbiased=False)) if len(y) > 1 else 0.0
-    loc = float(y.mean()) if return_loc is None else float(return_loc)
-    return loc, (std if std >= MIN_STD else 1.0)
 
 
 class TrajectoryDataset:
@@ -384,16 +359,21 @@ class TrajectoryDataset:
 
         See :func:`torchrl_lpt.data.memmap.save_memmap`.
         """
-        from .memmap import load_memmap, save_memmap
+        from .memmap import save_memmap
 
-        return load_memmap(save_memmap(self, path, chunk=chunk))
+        return TrajectoryDataset.from_memmap(save_memmap(self, path, chunk=chunk))
 
     @classmethod
     def from_memmap(cls, path) -> "TrajectoryDataset":
-        """A dataset whose trajectories stay on disk at ``path`` (:func:`torchrl_lpt.data.memmap.load_memmap`)."""
-        from .memmap import load_memmap
+        """The dataset in the folder ``path`` (written by :meth:`to_memmap` or
+        :func:`~torchrl_lpt.data.memmap.write_memmap`), its trajectories left on disk: memory-mapped,
+        read as they are indexed (:func:`~torchrl_lpt.data.memmap.read_memmap`)."""
+        from .memmap import read_memmap
 
-        return load_memmap(path)
+        data, info = read_memmap(path)
+        return cls(data, n_actions=info["n_actions"], return_loc=info["return_loc"], return_scale=info["return_scale"],
+                   metadata=info["metadata"], obs_loc=torch.tensor(info["obs_loc"]),
+                   obs_scale=torch.tensor(info["obs_scale"]))
 
     @property
     def on_disk(self) -> bool:
@@ -424,40 +404,3 @@ class TrajectoryDataset:
             parts.append(TrajectoryDataset(data, n_actions=self.n_actions, return_loc=self.return_loc,
                                            return_scale=self.return_scale, metadata=self.metadata))
         return parts[0], parts[1]
-
-
-def pad_episodes(episodes: Sequence[Episode], horizon: int | None = None) -> TensorDict:
-    """Right-pad episodes into the ``[n_traj, H_max]`` tensordict of the contract (``H_max``: ``horizon``
-    or the longest of them)."""
-    n = len(episodes)
-    horizon = max(len(ep.reward) for ep in episodes) if horizon is None else horizon
-    lengths = np.array([len(ep.reward) for ep in episodes], dtype=np.int64)
-    valid = np.arange(horizon)[None, :] < lengths[:, None]  # [n, H]
-
-    def stack(field: str, dtype) -> torch.Tensor:
-        first = getattr(episodes[0], field)
-        out = np.zeros((n, horizon, *first.shape[1:]), dtype=dtype)
-        out[valid] = np.concatenate([getattr(ep, field) for ep in episodes])
-        return torch.from_numpy(out)
-
-    data = TensorDict(
-        {
-            "observation": stack("observation", np.float32),
-            "action": stack("action", np.float32),
-            "reward": stack("reward", np.float32),
-            "return": torch.tensor([ep.reward.sum() for ep in episodes], dtype=torch.float32),
-            "mask": torch.from_numpy(valid),
-            "length": torch.from_numpy(lengths),
-            "traj_index": torch.arange(n),
-        },
-        batch_size=[n],
-    )
-    if episodes[0].action_mask is not None:
-        data["action_mask"] = stack("action_mask", bool)
-    # per-trajectory facts for the baselines, kept only where every trajectory has them
-    if all(ep.terminated is not None for ep in episodes):
-        data["terminated"] = torch.tensor([bool(ep.terminated) for ep in episodes])
-    if all(ep.final_observation is not None for ep in episodes):
-        data["final_observation"] = torch.from_numpy(np.stack([ep.final_observation for ep in episodes])
-                                                     .astype(np.float32))
-    return data
