@@ -7,10 +7,16 @@ A checkpoint (``torch.save`` of a dict, written to ``PATH.tmp``, flushed to disk
 ``spec`` (observation / action spec of the data, :func:`~torchrl_lpt.factory.dataset_spec`),
 ``config`` and the RNG state; a data-parallel run adds ``extra["world_size"]`` and
 ``extra["rng_ranks"]``.
+
+All of it is tensors and plain data, read back with ``torch.load(weights_only=True)``
+(:func:`~torchrl_lpt.serialization.safe_load`), so opening a checkpoint someone shares runs no code.
+A file that needs full pickle (an older version's) is refused; ``python -m torchrl_lpt.checkpoint
+convert OLD NEW --trust-checkpoint`` re-saves it in the safe format.
 """
 from __future__ import annotations
 
-import os
+import argparse
+import sys
 from pathlib import Path
 
 import torch
@@ -18,10 +24,14 @@ import torch
 from .config import LPTConfig
 from .factory import MODEL_FIELDS, build_loss
 from .objectives import LPTLoss
+from .serialization import UnsafeCheckpointError, atomic_save, convert_checkpoint, safe_load
 
 __all__ = [
     "CHECKPOINT_VERSION",
     "atomic_save",
+    "safe_load",
+    "UnsafeCheckpointError",
+    "convert_checkpoint",
     "save_checkpoint",
     "read_checkpoint",
     "check_spec",
@@ -55,44 +65,13 @@ def save_checkpoint(path, *, loss, optimizer, scheduler, step: int, chains: dict
     return atomic_save(state, path)
 
 
-def atomic_save(obj, path) -> Path:
-    """``torch.save`` to ``PATH.tmp``, flush it to disk, then ``os.replace`` it onto ``PATH``.
-
-    A process killed at any point (even ``kill -9``) leaves either the previous ``PATH``
-    or the new one, never half a file; a stale ``PATH.tmp`` is overwritten by the next save.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())  # the rename must not reach the disk before the data (power loss)
-    os.replace(tmp, path)
-    if hasattr(os, "O_DIRECTORY"):  # POSIX: make the rename itself durable
-        fd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    return path
-
-
 def read_checkpoint(path, *, resume: bool = False) -> dict:
     """The raw state of a checkpoint file, checked: ``ValueError`` naming the file if it is cut
-    short, not a torch file, or not a torchrl_lpt checkpoint (``resume``: one that can be continued)."""
+    short, not a torch file, or not a torchrl_lpt checkpoint (``resume``: one that can be continued);
+    :class:`~torchrl_lpt.serialization.UnsafeCheckpointError` (a ``ValueError``) if it needs full pickle,
+    which is never used to open it."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # a cut zip archive, a pickle of something else, ...: torch raises many kinds
-        reason = str(err).strip().splitlines()[0].split(". ")[0] if str(err).strip() else type(err).__name__
-        raise ValueError(
-            f"checkpoint {path} cannot be read ({reason}): the file is truncated or not a torch checkpoint "
-            f"({path.stat().st_size} bytes). Our own writes never leave a cut file (they go through "
-            f"{path.name}.tmp), so it was copied or replaced partially; delete it to start over."
-        ) from None
+    state = safe_load(path)  # no code runs: tensors and plain data only (UnsafeCheckpointError otherwise)
     needed = _MODEL_KEYS + (_RESUME_KEYS if resume else ())
     missing = [k for k in needed if not isinstance(state, dict) or state.get(k) is None]
     if missing:
@@ -149,3 +128,29 @@ def check_architecture(saved_config: dict, cfg: LPTConfig, where: str = "checkpo
         keep = " ".join(f"{k}={_override(saved_config[k])}" for k in differ)
         raise ValueError(f"{where} has another model architecture than the config: " + "; ".join(arch)
                          + f" (to continue it, override the config with the checkpoint's: {keep})")
+
+
+def main(argv=None) -> int:
+    """``python -m torchrl_lpt.checkpoint convert OLD NEW --trust-checkpoint``: re-save a checkpoint that needs
+    full pickle (written by an older torchrl_lpt) as tensors and plain data, which any version opens safely."""
+    p = argparse.ArgumentParser(prog="python -m torchrl_lpt.checkpoint",
+                                description="Checkpoint files: convert one written by an older version to the safe "
+                                            "format (tensors and plain data, opened without running code)")
+    sub = p.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("convert", help="re-save OLD (an LPT / DT / SAC checkpoint that needs full pickle) as NEW")
+    c.add_argument("old", help="the file to convert")
+    c.add_argument("new", help="where the safe copy goes (may be OLD itself: written atomically)")
+    c.add_argument("--trust-checkpoint", action="store_true",
+                   help="I trust where OLD came from: unpickling it in full runs any code it carries")
+    args = p.parse_args(argv)
+    try:
+        new = convert_checkpoint(args.old, args.new, trust_checkpoint=args.trust_checkpoint)
+    except (FileNotFoundError, PermissionError, TypeError, ValueError) as err:
+        print(f"error: {err.args[0] if err.args else err}", file=sys.stderr)
+        return 2
+    print(f"wrote {new}: tensors and plain data only, opened with torch.load(weights_only=True)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

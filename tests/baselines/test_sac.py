@@ -8,9 +8,11 @@ import signal
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 from torchrl_lpt.generators import sac
 from torchrl_lpt.generators.sac import SACConfig, export, load_snapshot, read_eval_log, train
+from torchrl_lpt.serialization import safe_load
 
 
 def quiet(_):
@@ -42,7 +44,7 @@ def test_eval_return_rises_on_inverted_pendulum(tmp_path):
 
 
 def _final_state(out):
-    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    state = safe_load(out / "checkpoint.pt")
     rows = [{k: r[k] for k in ("env_steps", "updates", "eval_return", "train_return", "loss_qvalue")}
             for r in read_eval_log(out)]
     return state, rows
@@ -69,14 +71,15 @@ def test_resume_continues_the_same_run_step_for_step(tmp_path):
     for k, v in a["loss"].items():
         assert torch.equal(v, b["loss"][k]), k
     assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])
-    da, db = a["buffer"]["data"], b["buffer"]["data"]
+    # the buffer is saved as plain data (a nested dict of tensors), no TensorDict to unpickle
+    da, db = (TensorDict(s["buffer"]["data"]).auto_batch_size_(batch_dims=1) for s in (a, b))
     assert da.shape == db.shape == (800,) and (da == db).all()
 
 
 def test_resume_restores_the_saved_state_exactly(tmp_path):
     out = tmp_path / "run"
     train(pendulum_cfg(total_steps=400), out, progress=False, log=quiet)
-    saved = torch.load(out / "checkpoint.pt", weights_only=False)
+    saved = safe_load(out / "checkpoint.pt")
     # a resume with no budget left rebuilds everything from the checkpoint and stops at once
     summary = train(pendulum_cfg(total_steps=400), out, resume=True, progress=False, log=quiet)
     assert summary["env_steps"] == 400 and summary["stopped"] == "budget"
@@ -93,7 +96,7 @@ def test_sigterm_checkpoints_at_the_batch_end_and_stops(tmp_path):
 
     summary = train(pendulum_cfg(), out, progress=False, log=log)
     assert summary["stopped"] == "signal" and summary["env_steps"] == 400
-    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    state = safe_load(out / "checkpoint.pt")
     assert state["counters"]["env_steps"] == 400
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is removed again
 

@@ -15,6 +15,7 @@ from tensordict import TensorDict
 
 from torchrl_lpt import LPTLoss
 from torchrl_lpt.distributed import DataParallel
+from torchrl_lpt.serialization import safe_load
 from torchrl_lpt.train import build_loss, dataset_spec, read_checkpoint, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -35,7 +36,7 @@ def two_ranks(tmp_path_factory):
                            str(ROOT / "tests" / "_ddp_worker.py"), str(out)],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    ranks = [torch.load(out / f"rank{r}.pt", weights_only=False) for r in range(2)]
+    ranks = [torch.load(out / f"rank{r}.pt", weights_only=True) for r in range(2)]  # the worker's records
     return out / "checkpoint.pt", ranks
 
 
@@ -149,9 +150,9 @@ def test_ctrl_c_on_one_rank_stops_both_and_the_resume_continues_exactly(two_rank
 
 def test_a_one_process_checkpoint_resumes_on_two_ranks_with_its_chains(two_ranks):
     ckpt, ranks = two_ranks
-    saved = torch.load(ckpt.parent / "one_at_step_2.pt", weights_only=False)
+    saved = safe_load(ckpt.parent / "one_at_step_2.pt")
     assert saved["step"] == 2 and saved["extra"].get("world_size") is None  # written by one process
-    assert torch.load(ckpt.parent / "one.pt", weights_only=False)["extra"]["world_size"] == 2
+    assert safe_load(ckpt.parent / "one.pt")["extra"]["world_size"] == 2
     for r in ranks:
         step, batches = r["from_one"]
         assert step == 3 and len(batches) == 1  # one step more, from step 2

@@ -9,6 +9,7 @@ import shutil
 import pytest
 import torch
 from _examples import ROOT, load_example
+from torchrl_lpt.serialization import safe_load
 
 pytest.importorskip("gymnasium_robotics")
 
@@ -62,7 +63,7 @@ def test_smoke_run_writes_table_checkpoint_and_plots(smoke):
     if HAS_TRANSFORMERS:
         assert "| DT-final |" in table and "| DT-RTG |" in table
     assert "| BC |" in table and (out / "seed0" / "bc.pt").is_file()
-    state = torch.load(out / "seed0" / "checkpoint.pt", weights_only=False)
+    state = safe_load(out / "seed0" / "checkpoint.pt")
     assert state["step"] == 4
     assert {"model", "optimizer", "scheduler", "chains", "spec", "config"} <= set(state)
     assert state["chains"]["z0_chain"].shape[1:] == (4, 8) and state["chains"]["z0_chain_valid"].any()
@@ -116,7 +117,7 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
 
     root, out, _ = smoke
     path = out / "seed0" / "checkpoint.pt"
-    state = torch.load(path, weights_only=False)
+    state = safe_load(path)
     train, _ = training_split(TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root)),
                               int(state["spec"]["n_traj"]))
     bank = chain_bank(state["chains"], train.returns)
@@ -157,7 +158,7 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     made.clear()
     with contextlib.redirect_stdout(io.StringIO()):
         example.main(no_baselines(tiny_args(root, tmp_path / "run2", "plan_init=posteriors", "plan_bank=chains")))
-    chains = torch.load(tmp_path / "run2" / "seed0" / "checkpoint.pt", weights_only=False)["chains"]
+    chains = safe_load(tmp_path / "run2" / "seed0" / "checkpoint.pt")["chains"]
     valid = chains["z0_chain_valid"].bool()
     assert torch.equal(made[-1]["plan_bank"][0], chains["z0_chain"][valid])  # plan_bank=chains: the stored chains
     # plan_bank_start_k: the bank carries each trajectory's first observation, and the actors draw near the start
@@ -198,7 +199,7 @@ def test_diagnostics_cli_sets_the_planning_sampler(smoke, capsys):
     # no Langevin step from the chain: the plan is the best training trajectory's stored chain itself
     assert diagnose(ckpt + ["--plan-steps", "0"]) == 0
     still = json.loads(capsys.readouterr().out)
-    state = torch.load(path, weights_only=False)
+    state = safe_load(path)
     data = TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root))
     train, _ = training_split(data, int(state["spec"]["n_traj"]))
     chain = best_chain(state["chains"], train.returns)
@@ -234,7 +235,7 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
     sweep.main(ckpt + ["--targets", "0", "data_max", "--weights", "1", "3", "--episodes", "2",
                        "--out", str(tmp_path / "sweep.json")])
     rows = json.loads((tmp_path / "sweep.json").read_text())["rows"]
-    state = torch.load(out / "seed0" / "checkpoint.pt", weights_only=False)
+    state = safe_load(out / "seed0" / "checkpoint.pt")
     assert [(r["target"], r["w"]) for r in rows] == [("0", 1.0), ("0", 3.0), ("data_max", 1.0), ("data_max", 3.0)]
     assert rows[0]["y"] == 0 and rows[2]["y"] > 0
     for r in rows:
@@ -317,7 +318,7 @@ def test_resume_continues_from_the_checkpoint_step(smoke, tmp_path, capsys):
     args[args.index("--steps") + 1] = "6"
     example.main(args + ["--no-plots"])
     assert "resumed from" in capsys.readouterr().out
-    assert torch.load(run / "seed0" / "checkpoint.pt", weights_only=False)["step"] == 6
+    assert safe_load(run / "seed0" / "checkpoint.pt")["step"] == 6
 
 
 def test_zero_steps_leave_lpt_untrained_and_the_table_says_so(smoke, tmp_path):
@@ -326,7 +327,7 @@ def test_zero_steps_leave_lpt_untrained_and_the_table_says_so(smoke, tmp_path):
     args = no_baselines(tiny_args(root, tmp_path / "run"))
     args[args.index("--steps") + 1] = "0"
     example.main(args + ["--no-plots"])
-    assert torch.load(tmp_path / "run" / "seed0" / "checkpoint.pt", weights_only=False)["step"] == 0
+    assert safe_load(tmp_path / "run" / "seed0" / "checkpoint.pt")["step"] == 0
     assert json.loads((tmp_path / "run" / "results.json").read_text())["train_steps"] == 0
     assert "LPT 0 x 4 trajectories" in (tmp_path / "run" / "results.md").read_text()
 
@@ -445,7 +446,7 @@ def test_a_finished_run_is_not_overwritten_without_force(smoke, tmp_path, capsys
     # the smoke run also evaluated (--eval-every 2): compare the series both runs log
     assert fresh and all(fresh[k] == csv_rows[k] for k in fresh), (fresh, csv_rows)
     assert not (run / "latent_tsne.png").exists() and not (run / "seed0" / "dt.pt").exists()
-    assert torch.load(ckpt, weights_only=False)["step"] == 4
+    assert safe_load(ckpt)["step"] == 4
 
 
 def test_ctrl_c_prints_the_exact_resume_command(smoke, tmp_path, capsys, monkeypatch):
@@ -488,7 +489,7 @@ def test_ctrl_c_in_a_real_run_saves_a_checkpoint(smoke, tmp_path):
         proc.kill()
     assert proc.returncode == 130, err
     assert "Continue with:\n  python examples/lpt_d4rl.py --resume " in err and "Traceback" not in err
-    step = torch.load(tmp_path / "run" / "seed0" / "checkpoint.pt", weights_only=False)["step"]
+    step = safe_load(tmp_path / "run" / "seed0" / "checkpoint.pt")["step"]
     assert 0 < step < 100000 and f"interrupted after step {step} of 100000" in err
 
 
@@ -548,7 +549,7 @@ def test_two_ranks_train_one_model_and_rank_0_alone_writes_the_run(smoke, tmp_pa
     proc = _torchrun(no_baselines(tiny_args(root, run, "--no-plots")), timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert proc.stdout.count("| LPT |") == 1 and "(2 ranks of 2)" in proc.stdout  # one table, from rank 0
-    state = torch.load(run / "seed0" / "checkpoint.pt", weights_only=False)
+    state = safe_load(run / "seed0" / "checkpoint.pt")
     assert state["step"] == 4 and state["extra"]["world_size"] == 2
     owners = {int(i) % 2 for i in state["chains"]["z0_chain_valid"].nonzero().flatten()}
     assert owners == {0, 1}  # chains of both ranks' shards

@@ -52,6 +52,7 @@ from torchrl.data import Unbounded
 
 from .._extras import require
 from ..rolling import RollingWindow, discrete_action, window_timesteps, with_newest
+from ..serialization import safe_load
 from ._common import check_steps, config_from, run_steps
 
 __all__ = ["DTConfig", "dt_config", "DTNet", "make_dt_actor", "sample_windows", "discrete_dt_loss", "DTPolicy", "DTResult",
@@ -332,6 +333,8 @@ def load_dt(source) -> DTResult:
 
     Raises:
         FileNotFoundError: no such file.
+        UnsafeCheckpointError: (a ``ValueError``) the file needs full pickle (an older version's, or
+            other objects), which is never used; ``python -m torchrl_lpt.checkpoint convert`` re-saves it.
         ValueError: the state is not a DT baseline's (e.g. a BC file, or an LPT checkpoint), or
             its weights do not fit its own config.
     """
@@ -340,7 +343,7 @@ def load_dt(source) -> DTResult:
         where = str(source)
         if not Path(source).is_file():
             raise FileNotFoundError(f"no DT baseline file {where}")
-        source = torch.load(source, map_location="cpu", weights_only=False)
+        source = safe_load(source)  # tensors and plain data only: opening a shared file runs no code
     if not isinstance(source, dict):
         raise ValueError(f"{where}: expected a DTResult.state_dict() (a dict), got {type(source).__name__}")
     missing = [k for k in _STATE_KEYS if k not in source]

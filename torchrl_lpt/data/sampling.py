@@ -9,6 +9,8 @@ from tensordict import TensorDictBase
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs import Transform
 
+from ..serialization import safe_load
+
 __all__ = ["STEP_KEYS", "LengthProportionalSampler", "CropToLongest"]
 
 # Keys with a time dimension (dim 1) in a trajectory batch (docs/contracts.md).
@@ -55,7 +57,7 @@ class LengthProportionalSampler(Sampler):
         file = Path(path) / _WEIGHTS_FILE
         if not file.is_file():
             raise FileNotFoundError(f"{file} not found: not a folder written by LengthProportionalSampler.dumps")
-        self.load_state_dict(torch.load(file, weights_only=True))
+        self.load_state_dict(safe_load(file))
 
     def state_dict(self) -> dict[str, Any]:
         return {"weights": self.weights}

@@ -48,7 +48,7 @@ import torch
 from torch import nn
 
 from ..eval import evaluate, keep_num_threads
-from ..checkpoint import atomic_save
+from ..serialization import atomic_save, safe_load
 from ..data.references import D4RL_REF_SCORES
 
 __all__ = [
@@ -262,7 +262,7 @@ def load_snapshot(snapshot):
         path = Path(snapshot)
         if not path.is_file():
             raise FileNotFoundError(f"no SAC snapshot at {path}")
-        snapshot = torch.load(path, map_location="cpu", weights_only=True)
+        snapshot = safe_load(path)
     if not isinstance(snapshot, dict) or snapshot.get("format") != "torchrl_lpt.sac_actor/1":
         raise ValueError(f"not a torchrl_lpt SAC actor snapshot (format {snapshot.get('format') if isinstance(snapshot, dict) else type(snapshot)})")
     actor = make_actor(snapshot["obs_dim"], snapshot["action_low"], snapshot["action_high"], snapshot["hidden"])
@@ -317,15 +317,23 @@ _KEEP_KEYS = ["observation", "action", ("next", "observation"), ("next", "reward
 
 
 def _buffer_state(rb) -> dict:
-    """The filled rows of the replay buffer and its writer's cursor (not the empty tail)."""
+    """The filled rows of the replay buffer (a nested dict of tensors: plain data, no TensorDict to
+    unpickle) and its writer's cursor (not the empty tail)."""
     n = len(rb)
-    return {"data": rb.storage[:n].clone() if n else None, "writer": rb.writer.state_dict()}
+    return {"data": rb.storage[:n].clone().to_dict() if n else None, "writer": rb.writer.state_dict()}
 
 
 def _load_buffer_state(rb, state: dict) -> None:
+    from tensordict import TensorDict
+
     if state["data"] is not None:
-        rb.extend(state["data"])
+        rb.extend(TensorDict(state["data"]).auto_batch_size_(batch_dims=1))  # [rows], the columns' first dim
     rb.writer.load_state_dict(state["writer"])
+
+
+def _numpy_rng_state(saved) -> tuple:
+    """``np.random.get_state()`` back from a checkpoint, where its key array is a tensor (atomic_save's to_plain)."""
+    return tuple(v.numpy() if isinstance(v, torch.Tensor) else v for v in saved)
 
 
 class _StopRequest:
@@ -414,7 +422,7 @@ def train(cfg: SACConfig, out, *, resume: bool = False, progress: bool = True, l
         if not resume:
             raise FileExistsError(f"{out} already holds a SAC run ({ckpt_path}); pass resume=True / --resume to "
                                   "continue it, or choose another output folder")
-        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        state = safe_load(ckpt_path)  # tensors and plain data only: opening a shared run runs no code
         _check_resumable(state["config"], cfg, out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "snapshots").mkdir(exist_ok=True)
@@ -457,7 +465,7 @@ def train(cfg: SACConfig, out, *, resume: bool = False, progress: bool = True, l
         if state is not None:
             collector.load_state_dict(state["collector"])
             torch.set_rng_state(state["rng"]["torch"])
-            np.random.set_state(state["rng"]["numpy"])
+            np.random.set_state(_numpy_rng_state(state["rng"]["numpy"]))
 
         def save_checkpoint(episode_index: int):
             atomic_save({
