@@ -179,7 +179,9 @@ def minari_to_memmap(dataset_id: str, path, root=None, *, chunk: int = 256, **kw
 
 
 def load_memmap(path) -> TrajectoryDataset:
-    """The dataset in the folder ``path``, its rows left on disk (memory-mapped, read as they are indexed)."""
+    """The dataset in the folder ``path``, its rows left on disk (memory-mapped, read as they are indexed).
+
+    Tensors and JSON only: a folder holding a pickled field (which could run code) is a ``ValueError``."""
     path = Path(path)
     info_file = path / _INFO
     if not info_file.is_file() or not (path / _ROWS / "meta.json").is_file():
@@ -191,7 +193,15 @@ def load_memmap(path) -> TrajectoryDataset:
     if info.get("version", FORMAT_VERSION) > FORMAT_VERSION:
         raise ValueError(f"{path} has memmap format version {info['version']}; this torchrl_lpt reads "
                          f"version {FORMAT_VERSION} and older")
-    data = TensorDict.load_memmap(path / _ROWS)
+    try:  # tensordict would unpickle a non-tensor field (pickle.pkl), which runs any code it carries
+        data = TensorDict.load_memmap(path / _ROWS, allow_pickle=False)
+    except RuntimeError as err:
+        if "pickle" not in str(err).lower():
+            raise
+        raise ValueError(f"{path} was not opened: {path / _ROWS} holds a pickled non-tensor field, which only "
+                         "pickle can rebuild, and pickle runs whatever code a file carries; torchrl_lpt writes "
+                         "tensors only there (save_memmap / write_memmap), so this folder was written by other "
+                         "code. Rewrite it from its source data") from None
     return TrajectoryDataset(data, n_actions=info["n_actions"], return_loc=info["return_loc"],
                              return_scale=info["return_scale"], metadata=info["metadata"],
                              obs_loc=torch.tensor(info["obs_loc"]), obs_scale=torch.tensor(info["obs_scale"]))
