@@ -20,6 +20,7 @@ from pathlib import Path, PurePath
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 
 __all__ = ["UnsafeCheckpointError", "atomic_save", "safe_load", "to_plain", "convert_checkpoint", "CONVERT_COMMAND"]
 
@@ -57,7 +58,7 @@ def to_plain(obj, where: str = "state"):
         return torch.from_numpy(np.array(obj))  # a copy: the tensor must not share a buffer torch cannot own
     if isinstance(obj, PurePath):
         return str(obj)
-    if _is_tensordict(obj):
+    if isinstance(obj, TensorDictBase):
         return to_plain(obj.to_dict(), where)
     if isinstance(obj, dict):
         items = [(to_plain(k, f"a key of {where}"), to_plain(v, f"{where}[{k!r}]")) for k, v in obj.items()]
@@ -72,14 +73,6 @@ def to_plain(obj, where: str = "state"):
     raise TypeError(f"cannot write {where} to a checkpoint: it is a {type(obj).__module__}.{type(obj).__qualname__}; "
                     "checkpoints hold tensors, numbers, strings, None and dicts / lists / tuples of them, so that "
                     "opening one cannot run code (convert it to plain data first, e.g. a dataclass with asdict)")
-
-
-def _is_tensordict(obj) -> bool:
-    try:
-        from tensordict import TensorDictBase
-    except ImportError:  # pragma: no cover - tensordict is a dependency
-        return False
-    return isinstance(obj, TensorDictBase)
 
 
 def _first_non_plain(obj, where: str = "state") -> str | None:

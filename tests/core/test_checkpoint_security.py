@@ -201,7 +201,8 @@ def test_writes_are_made_plain_or_refused(tmp_path):
     assert back["rng"][0] == "MT19937" and back["rng"][1].dtype == torch.uint32  # numpy's key array, a tensor
     assert type(back["rows"]) is dict and torch.equal(back["rows"]["a"], torch.ones(2, 1))
     assert type(back["history"][0]["score"]) is float
-    with pytest.raises(TypeError, match=r"cannot write state\['extra'\]\['fn'\] to a checkpoint: it is a builtins\.function"):
+    refused = r"cannot write state\['extra'\]\['fn'\] to a checkpoint: it is a builtins\.function"
+    with pytest.raises(TypeError, match=refused):
         atomic_save({"extra": {"fn": lambda: 0}}, tmp_path / "bad.pt")
     assert not (tmp_path / "bad.pt").exists()
     sd = torch.nn.Linear(2, 2).state_dict()
