@@ -181,7 +181,9 @@ def read_memmap(path) -> tuple[TensorDict, dict]:
     """The rows of the dataset folder ``path``, left on disk (memory-mapped, read as they are indexed), and
     its statistics and metadata (``n_actions``, ``return_loc`` / ``return_scale``, ``obs_loc`` / ``obs_scale``,
     ``metadata``). :meth:`TrajectoryDataset.from_memmap <torchrl_lpt.data.TrajectoryDataset.from_memmap>`
-    makes them a dataset."""
+    makes them a dataset.
+
+    Tensors and JSON only: a folder holding a pickled field (which could run code) is a ``ValueError``."""
     path = Path(path)
     info_file = path / _INFO
     if not info_file.is_file() or not (path / _ROWS / "meta.json").is_file():
@@ -193,4 +195,13 @@ def read_memmap(path) -> tuple[TensorDict, dict]:
     if info.get("version", FORMAT_VERSION) > FORMAT_VERSION:
         raise ValueError(f"{path} has memmap format version {info['version']}; this torchrl_lpt reads "
                          f"version {FORMAT_VERSION} and older")
-    return TensorDict.load_memmap(path / _ROWS), info
+    try:  # tensordict would unpickle a non-tensor field (pickle.pkl), which runs any code it carries
+        data = TensorDict.load_memmap(path / _ROWS, allow_pickle=False)
+    except RuntimeError as err:
+        if "pickle" not in str(err).lower():
+            raise
+        raise ValueError(f"{path} was not opened: {path / _ROWS} holds a pickled non-tensor field, which only "
+                         "pickle can rebuild, and pickle runs whatever code a file carries; torchrl_lpt writes "
+                         "tensors only there (save_memmap / write_memmap), so this folder was written by other "
+                         "code. Rewrite it from its source data") from None
+    return data, info
