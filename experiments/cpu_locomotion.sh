@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The Gym-MuJoCo table beyond hopper-medium-replay (issue #14) at the CPU budget of the hopper runs
-# (docs/example.md): LPT / LPT-EI against final-return DT, return-to-go DT, BC and CQL, dense and
+# (docs/results.md, "Hopper medium-replay"): LPT / LPT-EI against final-return DT, return-to-go DT, BC and CQL, dense and
 # delayed rewards, 5 seeds, on each locomotion dataset named (default: halfcheetah-medium-replay).
 #
 #   bash experiments/cpu_locomotion.sh [OUT] [STEPS] [DATASET ...]

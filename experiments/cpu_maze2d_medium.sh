@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# maze2d-medium and its stitching probe at the CPU budget of the umaze tables (docs/example.md), 5 seeds:
+# maze2d-medium and its stitching probe at the CPU budget of the umaze tables (docs/results.md), 5 seeds:
 # the runs issue #10 asks for that this machine did not have the time for (about 2-2.5 h each here).
 #
 #   bash experiments/cpu_maze2d_medium.sh [OUT] [STEPS]      (defaults: runs/maze2d_medium, 1000)

@@ -9,11 +9,11 @@
 # 15 Langevin steps from noise / 2 persistent). 5 seeds; LPT and LPT-EI against final-return DT,
 # return-to-go DT, BC and CQL on the same trajectories, the reward-based ones on dense and on delayed
 # rewards (--rewards both); 50 episodes per seed. LPT trains on the GPU; baselines and evaluations on CPU.
-# Budget: on 2 shared CPU cores the small profile (batch 16) took ~1.1 s per step (docs/example.md);
+# Budget: on 2 shared CPU cores the small profile (batch 16) took ~1.1 s per step (experiments/LOG.md);
 # the paper profile is ~30x the tokens per step. Time it first:  bash experiments/gpu_hopper.sh runs/probe 2
 # The plan diagnostics after each seed say whether planning reaches the best trajectories'
 # behaviour (plan_gain_top > 0), which the CPU runs lacked. return_sigma=0.1: the return term at our data's
-# scale (returns spread 169; the official return_scale=1000 was chosen for D4RL's ~1 000); docs/example.md.
+# scale (returns spread 169; the official return_scale=1000 was chosen for D4RL's ~1 000); docs/results.md, "Hopper medium-replay".
 set -euo pipefail
 OUT=${1:-runs/gpu_hopper}
 STEPS=${2:-20000}

@@ -9,7 +9,7 @@
 # 5 seeds, LPT and LPT-EI against DT-final, DT-RTG and BC on the same trajectories, 50 episodes
 # per seed. LPT trains on the GPU; the baselines and every evaluation run on the CPU.
 # Budget: on 2 shared CPU cores the small profile took ~1 s per step with batches of 16 trajectories
-# (measured, docs/example.md); the paper profile's batches are 500 trajectories with 15 Langevin
+# (measured, experiments/LOG.md); the paper profile's batches are 500 trajectories with 15 Langevin
 # steps from noise, i.e. >30x the work per step (its CPU time per step was not measured here).
 # The official code trained ~2000 epochs (30 h on an A100, paper appendix). Time one step first:
 #   bash experiments/gpu_umaze.sh runs/probe 2

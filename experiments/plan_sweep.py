@@ -35,7 +35,7 @@ from torchrl_lpt.generators import get_generator  # noqa: E402
 from torchrl_lpt.presets import get_preset  # noqa: E402
 from torchrl_lpt.train import train  # noqa: E402
 
-# The sweep's variants were measured at the umaze preset's one layer (docs/example.md's table), before the
+# The sweep's variants were measured at the umaze preset's one layer (experiments/LOG.md, "Diagnostics before and after"), before the
 # example's small profile raised the generator to its DT baseline's two: keep it, so the table reproduces.
 BASE = dict(SMALL, return_sigma=0.1, n_layers=1)
 # Every variant names both options: the presets' defaults changed to v2's after this sweep.

@@ -16,7 +16,7 @@ trajectories' persistent training chains instead (no inference: ``plan_bank="cha
 the draw. ``--near-start N`` also conditions on the episode's start, a Monte-Carlo ``p(z | y, s_0)``:
 each episode draws among the N of the k trajectories whose first observation is nearest its own
 (the product's ``plan_bank_start_k=N``: distance in the generator's normalised observations; until
-2026-12-21 this probe measured it on the raw x-y position alone, docs/example.md).
+2026-12-21 this probe measured it on the raw x-y position alone, experiments/LOG.md).
 The rows have ``target_sweep.py``'s format (``w: null``), with the same episode starts
 (``evaluate(seed=0)``), so ``experiments/sweep_contrast.py`` compares the targets. A row of this
 script against the same target's row of ``target_sweep.py`` compares the two planners on the same
