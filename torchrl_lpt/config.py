@@ -47,7 +47,7 @@ class LPTConfig:
             other layer; the paper's code) for the ``z`` pathway of the generator (see
             :class:`~torchrl_lpt.modules.TrajectoryGenerator`). With ``"gpt"`` and ``action_std=1`` the
             generator learned to ignore ``z`` on maze2d-umaze (plan information gain +0.0003
-            nats/step against +0.23 with these defaults; docs/example.md).
+            nats/step against +0.23 with these defaults; docs/model.md, "Options that decide whether the plan is used").
         action_token_dropout: probability of hiding an input action token in training (0: paper).
         attention: the generator's windowed self-attention kernel: ``"auto"`` (flex_attention on CUDA,
             the blocked kernel on the CPU), ``"blocked"`` or ``"flex"`` (docs/scaling.md).
@@ -65,24 +65,24 @@ class LPTConfig:
     Planning (Algorithm 2):
         env_target: the official ``env_targets`` (data units), used with ``--target-return env_target``;
             the default planning target is the dataset's best return (targets far above the data
-            throw the plan off the posteriors' manifold, docs/example.md).
+            throw the plan off the posteriors' manifold, docs/model.md).
         return_scale: the return head models ``(y - return_loc) / return_scale``; None: the dataset's
             (the official LPT scale of its env family, 1000 for Gym-MuJoCo); ``"std"``: the standard
             deviation of the training returns, so that ``return_sigma`` is in units of the data's own
             spread. The official scales were chosen for D4RL's returns; on data whose returns spread
             much less (our generated hopper medium-replay: std 169) ``return_sigma=1`` at scale 1000 is
-            6 standard deviations and the return head ignores ``z`` (docs/example.md).
+            6 standard deviations and the return head ignores ``z`` (docs/results.md, "Hopper medium-replay").
         plan_langevin_steps, plan_step_size: the planning sampler (official: 20 steps). A return head that
             is sharp in ``z`` (``return_scale="std"`` with a small ``return_sigma``) can make the official step
-            overshoot at ``w > 1``; a tenth of the step with ten times the steps is stable (docs/example.md).
+            overshoot at ``w > 1``; a tenth of the step with ten times the steps is stable (docs/model.md).
         plan_init: ``"chain"`` (start from the best training trajectory's chain, as the
             official code), ``"noise"`` (as the paper's text) or ``"posteriors"`` (start from a
             posterior of a training trajectory whose return is near the target, one drawn per plan
-            among the ``plan_bank_k`` nearest: plans on the posteriors' manifold, docs/example.md).
+            among the ``plan_bank_k`` nearest: plans on the posteriors' manifold, docs/model.md).
         plan_bank: the posteriors of ``plan_init="posteriors"``: ``"fresh"`` (inferred with the final
             model, 30 Langevin steps from noise, for the trajectories near the planning target) or
             ``"chains"`` (the stored training chains; free, but they moved the behaviour less on
-            maze2d-umaze, docs/example.md).
+            maze2d-umaze, docs/model.md).
         plan_bank_k: how many training trajectories ``plan_init="posteriors"`` draws from.
         plan_bank_start_k: 0 (default): that draw knows the target return only. ``N >= 1``: among the
             ``plan_bank_k``, it is among the ``N`` whose first observation is nearest the episode's
@@ -107,7 +107,7 @@ class LPTConfig:
     max_timestep: int = 1000
     action_bound: float | None = 1.0
     # Not the paper's unit variance and N(0, 0.02) init: with those the generator ignored z on
-    # maze2d-umaze (docs/example.md, "Does the plan matter?"); these two make it use z.
+    # maze2d-umaze (docs/model.md, "Options that decide whether the plan is used"); these two make it use z.
     action_std: float = 0.5
     latent_init: str = "default"
     action_token_dropout: float = 0.0
