@@ -133,18 +133,21 @@ def return_scale(spec: dict, cfg: LPTConfig) -> float:
     return float(cfg.return_scale)
 
 
-def build_loss(spec: dict, cfg: LPTConfig) -> LPTLoss:
+def build_loss(spec: dict, cfg: LPTConfig, **loss_kwargs) -> LPTLoss:
     """:func:`make_lpt_modules` inside an ``LPTLoss`` with the config's Langevin settings (the loss owns the
     three modules, so ``loss.state_dict()`` is the model).
 
     Args:
         spec: :func:`dataset_spec` of the training data (or a checkpoint's ``spec``).
         cfg: the run's config.
+
+    Keyword Args:
+        **loss_kwargs: more ``LPTLoss`` arguments that no config field sets (e.g. ``reduction="none"``).
     """
     return LPTLoss(*make_lpt_modules(spec, cfg), langevin_steps=cfg.langevin_steps,
                    langevin_steps_persistent=cfg.langevin_steps_persistent,
                    langevin_step_size=cfg.langevin_step_size, langevin_grad_clip=cfg.langevin_grad_clip,
-                   return_weight=cfg.return_weight)
+                   return_weight=cfg.return_weight, **loss_kwargs)
 
 
 def make_optimizer(loss: nn.Module, cfg: LPTConfig) -> torch.optim.Optimizer:

@@ -30,6 +30,15 @@ def test_torchrl_style_loop_runs():
     assert rb.storage[sample["index"]]["lpt", "chain_valid"].all()  # nested chain columns written
 
 
+def test_trainer_snippet_runs_after_the_loop():
+    namespace: dict = {}
+    exec(compile(_block("Your own loop"), "README loop", "exec"), namespace)
+    rb = namespace["rb"]
+    before = int(rb.storage[("lpt", "chain_valid")].sum())
+    exec(compile(_block("With TorchRL's `Trainer`"), "README trainer", "exec"), namespace)
+    assert int(rb.storage[("lpt", "chain_valid")].sum()) >= before  # the Trainer wrote chains back too
+
+
 def test_acting_snippet_runs():
     namespace: dict = {}
     exec(compile(_block("Acting"), "README acting", "exec"), namespace)
