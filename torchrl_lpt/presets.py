@@ -23,7 +23,7 @@ from dataclasses import replace
 
 from .config import LPTConfig, apply_overrides
 
-__all__ = ["PRESETS", "get_preset", "preset_for", "fit_horizon", "env_spec_fields"]
+__all__ = ["PRESETS", "PAPER_MODEL", "get_preset", "preset_for", "fit_horizon", "env_spec_fields"]
 
 
 def _preset(name, *, n_layers, n_heads, hidden, context_length, lr, env_target, max_timestep, return_scale,
@@ -85,15 +85,26 @@ _ENV_FAMILIES = {
 }
 
 
-def get_preset(name: str, **overrides) -> LPTConfig:
+# What the paper's model differs in from the package's defaults (LPTConfig, the module factories): the unit
+# action variance of the paper's text and the official code's N(0, 0.02) init of the z pathway, with which
+# the generator learned to ignore z on maze2d-umaze (docs/model.md, "Options that decide whether the plan
+# is used"). The official planner (plan_init="chain") and every size, rate and schedule are the presets' own.
+PAPER_MODEL = {"action_std": 1.0, "latent_init": "gpt"}
+
+
+def get_preset(name: str, *, paper: bool = False, **overrides) -> LPTConfig:
     """The preset ``name`` (a copy), with ``overrides`` applied.
+
+    Keyword Args:
+        paper: True: the paper's model exactly (:data:`PAPER_MODEL`: ``action_std=1``, ``latent_init="gpt"``),
+            for reproduction; False (default): the package's recommended likelihood.
 
     Raises:
         KeyError: unknown ``name`` (the message lists the presets).
     """
     if name not in PRESETS:
         raise KeyError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")
-    return apply_overrides(PRESETS[name], overrides)
+    return apply_overrides(PRESETS[name], {**(PAPER_MODEL if paper else {}), **overrides})
 
 
 def env_spec_fields(env_spec) -> tuple[str | None, int | None]:
@@ -124,7 +135,7 @@ def fit_horizon(cfg: LPTConfig, env_spec) -> LPTConfig:
     return replace(cfg, max_episode_steps=horizon, max_timestep=max(cfg.max_timestep, horizon))
 
 
-def preset_for(dataset_id: str, *, env_spec=None, **overrides) -> LPTConfig:
+def preset_for(dataset_id: str, *, env_spec=None, paper: bool = False, **overrides) -> LPTConfig:
     """The preset of a dataset id, e.g. ``"torchrl_lpt/maze2d-umaze-v0"``, ``"mujoco/hopper/medium-v0"``,
     ``"D4RL/pointmaze/medium-v2"``, ``"D4RL/kitchen/mixed-v2"``.
 
@@ -133,6 +144,7 @@ def preset_for(dataset_id: str, *, env_spec=None, **overrides) -> LPTConfig:
             dict). When the id names no task, the env id picks the family (``Hopper-v5`` ->
             ``hopper``, ``AntMaze_Large-v4`` -> ``antmaze``); its ``max_episode_steps``
             sets the horizon (:func:`fit_horizon`).
+        paper: the paper's model exactly (see :func:`get_preset`).
         **overrides: config fields to change (applied last).
 
     Raises:
@@ -154,4 +166,4 @@ def preset_for(dataset_id: str, *, env_spec=None, **overrides) -> LPTConfig:
                 "as target and the env spec's horizon (set return_scale= to about your returns' spread)"
             )
         name = _ENV_FAMILIES[max(families, key=len)]
-    return apply_overrides(fit_horizon(get_preset(name), env_spec), overrides)
+    return apply_overrides(fit_horizon(get_preset(name, paper=paper), env_spec), overrides)

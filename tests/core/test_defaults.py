@@ -133,3 +133,15 @@ def test_a_return_scale_far_from_the_returns_spread_warns_and_one_near_it_does_n
         make_lpt_modules(spec, LPTConfig(return_scale=spec["return_std"] * FAR_RETURN_SCALE * 0.9))
         make_lpt_modules(spec, LPTConfig(return_scale="std"))
         make_lpt_modules(spec, LPTConfig(return_scale=None))
+
+
+def test_the_paper_flavour_of_a_preset_is_the_papers_model_and_nothing_else():
+    from torchrl_lpt.presets import PAPER_MODEL, get_preset, preset_for
+
+    ours, paper = get_preset("hopper"), get_preset("hopper", paper=True)
+    assert (paper.action_std, paper.latent_init) == (1.0, "gpt") == tuple(PAPER_MODEL.values())
+    assert (ours.action_std, ours.latent_init) == (LPTConfig().action_std, LPTConfig().latent_init)
+    differ = {k for k, v in ours.to_dict().items() if paper.to_dict()[k] != v}
+    assert differ == set(PAPER_MODEL)
+    assert preset_for("torchrl_lpt/maze2d-umaze-v0", paper=True).to_dict() == get_preset("maze2d-umaze", paper=True).to_dict()
+    assert get_preset("hopper", paper=True, action_std=0.7).action_std == 0.7  # overrides still win
