@@ -15,7 +15,7 @@ from .minari_io import refuse_all_zero
 from .readers import DONE_KEYS, episodes_from_hdf5, episodes_from_minari, episodes_from_ted, load_minari_dataset
 from .readers.kitchen import is_kitchen_dataset, kitchen_metadata
 from .references import d4rl_reference_scores
-from .sampling import CropToLongest, LengthProportionalSampler
+from .sampling import STEP_KEYS, CropToLongest, LengthProportionalSampler
 
 __all__ = ["TrajectoryDataset", "MIN_STD", "pad_episodes"]  # the last two: shared with data.memmap
 
@@ -316,7 +316,7 @@ class TrajectoryDataset:
 
     # -------------------------------------------------------------- replay buffer
     def replay_buffer(self, batch_size: int, sampler: str | Sampler = "uniform",
-                      latent_shape: Sequence[int] | None = None, crop: bool = True) -> TensorDictReplayBuffer:
+                      latent_shape: Sequence[int] | None = None, crop: bool = True, keys=None) -> TensorDictReplayBuffer:
         """A replay buffer whose rows are this dataset's trajectories.
 
         Args:
@@ -330,11 +330,17 @@ class TrajectoryDataset:
                 ``rb.storage.set(sample["index"], ...)`` (see
                 :func:`torchrl_lpt.write_back_chains`).
             crop: crop each batch's step keys to the batch's longest trajectory.
+            keys: the keys to store the columns under, so that a loss whose keys were remapped
+                (``loss.set_keys(observation=("agent", "obs"), ...)``) reads the rows as they are: an
+                :class:`~torchrl_lpt.LPTLoss` (its ``tensor_keys``), its ``tensor_keys``, or a dict
+                with some of the loss's key names (``observation``, ``action``, ``action_mask``,
+                ``return_``, ``mask``, ``traj_index``, ``chain``, ``chain_valid``). None: the
+                dataset's own names (the loss's defaults).
 
         Returns:
             a ``TensorDictReplayBuffer`` over a ``TensorStorage`` of ``[n_traj]``
             rows; samples are ``[batch_size]`` tensordicts with the keys of
-            ``data`` plus ``index`` (storage row).
+            ``data`` (renamed by ``keys``) plus ``index`` (storage row).
         """
         # shallow: shares the step tensors, owns its chain columns; LPT learns from
         # (trajectory, return) pairs only, so the step rewards stay out of its batches
@@ -342,6 +348,12 @@ class TrajectoryDataset:
         if latent_shape is not None:
             rows["z0_chain"] = torch.zeros(len(self), *latent_shape)
             rows["z0_chain_valid"] = torch.zeros(len(self), dtype=torch.bool)
+        names = _column_keys(keys)
+        for column, key in names.items():  # under the loss's keys (the step tensors stay shared)
+            if column in rows.keys():
+                value = rows.get(column)
+                del rows[column]
+                rows.set(key, value)
         if sampler == "uniform":
             sampler = RandomSampler()
         elif sampler == "length":
@@ -350,7 +362,7 @@ class TrajectoryDataset:
             raise ValueError(f"sampler must be 'uniform', 'length' or a torchrl Sampler, got {sampler!r}")
         rb = TensorDictReplayBuffer(storage=TensorStorage(rows), sampler=sampler, batch_size=batch_size)
         if crop:
-            rb.append_transform(CropToLongest())
+            rb.append_transform(CropToLongest(step_keys=[names.get(k, k) for k in STEP_KEYS]))
         return rb
 
     # ------------------------------------------------------------------ on disk
@@ -404,3 +416,23 @@ class TrajectoryDataset:
             parts.append(TrajectoryDataset(data, n_actions=self.n_actions, return_loc=self.return_loc,
                                            return_scale=self.return_scale, metadata=self.metadata))
         return parts[0], parts[1]
+
+
+# The loss's key names (LPTLoss._AcceptedKeys) of the columns a replay buffer stores -> the column names.
+_COLUMNS = {"observation": "observation", "action": "action", "action_mask": "action_mask", "return_": "return",
+            "mask": "mask", "traj_index": "traj_index", "chain": "z0_chain", "chain_valid": "z0_chain_valid"}
+
+
+def _column_keys(keys) -> dict:
+    """``{column: key}`` for the columns that ``keys`` (a loss, its ``tensor_keys`` or a dict of the loss's
+    key names) stores elsewhere than under their own name."""
+    if keys is None:
+        return {}
+    keys = getattr(keys, "tensor_keys", keys)
+    if not isinstance(keys, dict):
+        keys = {name: getattr(keys, name) for name in _COLUMNS if hasattr(keys, name)}
+    unknown = sorted(set(keys) - set(_COLUMNS))
+    if unknown:
+        raise ValueError(f"replay_buffer(keys=...): unknown key names {unknown}; expected some of {sorted(_COLUMNS)} "
+                         "(the names of LPTLoss.set_keys)")
+    return {_COLUMNS[name]: key for name, key in keys.items() if key != _COLUMNS[name]}
