@@ -51,8 +51,8 @@ from tensordict import TensorDict, TensorDictBase
 
 from .langevin import crop_batch, infer_plan, nearest_return_starts, posterior_chains  # noqa: F401 (re-exported)
 
-__all__ = ["PlanDiagnostics", "plan_diagnostics", "diagnose_dataset", "posterior_chains", "action_log_prob_per_step",
-           "crop_batch", "unstable_guidance", "main"]
+__all__ = ["PlanDiagnostics", "plan_diagnostics", "diagnose_dataset", "diagnose_run", "posterior_chains",
+           "action_log_prob_per_step", "crop_batch", "unstable_guidance", "explain", "plan_use_sentence", "main"]
 
 
 @dataclass
@@ -144,7 +144,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
                      top: TensorDictBase | None = None, n_chains: int = 2, posterior_steps: int = 30,
                      plan_steps: int = 20, plan_step_size: float | None = None, plan_init: torch.Tensor | None = None,
                      plan_bank: tuple | None = None, plan_bank_k: int = 16, plan_bank_start_k: int = 0,
-                     prior_draws: int = 8, seed: int = 0) -> PlanDiagnostics:
+                     prior_draws: int = 8, seed: int = 0, progress: bool = False) -> PlanDiagnostics:
     """Measure whether a trained LPT's plan carries information (see the module docstring).
 
     Args:
@@ -170,6 +170,8 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         prior_draws: prior plans per top trajectory; the ``*_gain_top*`` figures are against their mean
             log-likelihood.
         seed: seeds every random draw, so two calls on the same model agree.
+        progress: a tqdm bar over the stages (posteriors, first-half posteriors, top trajectories, plans, scores):
+            on a CPU the whole takes a minute or more.
     """
     several = not isinstance(guidance_weight, (int, float))
     weights = [float(w) for w in guidance_weight] if several else [float(guidance_weight)]
@@ -199,6 +201,13 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     else:
         top = crop_batch(top.exclude(k.chain, k.chain_valid), k.mask, step_keys)
     gen = loss.action_likelihood
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=5, desc="plan diagnostics: posteriors", disable=not progress, leave=False)
+
+    def stage(name):
+        bar.update()
+        bar.set_description(f"plan diagnostics: {name}")
 
     z0_post, e_start, e_end = posterior_chains(loss, batch, n_chains=n_chains, n_steps=posterior_steps, generator=g)
     z_post = _z(loss, z0_post[0])
@@ -212,6 +221,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     t = torch.arange(mask.shape[1])
     first = mask & (t < (mask.sum(-1, keepdim=True) // 2).clamp_min(1))  # >= 1 step: no empty mask row
     first_half = batch.clone(False).set(loss.tensor_keys.mask, first)
+    stage("first-half posteriors")
     z0_first, _, _ = posterior_chains(loss, first_half, n_chains=1, n_steps=posterior_steps, generator=g)
     second = mask & ~first
     gain_future = (action_log_prob_per_step(loss, batch, _z(loss, z0_first[0]), second)
@@ -221,6 +231,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     cross = (flat[0] - flat[1].roll(1, 0)).norm(dim=-1).mean()
 
     n_top = top.batch_size[0]
+    stage("top trajectories' posteriors")
     z0_top, _, _ = posterior_chains(loss, top, n_chains=1, n_steps=posterior_steps, generator=g)
     z_top = _z(loss, z0_top[0])
     # planning for each weight (the posterior figures are shared), then what the plans do to the top
@@ -243,11 +254,13 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
                               guidance_weight=w, n_steps=plan_steps, step_size=plan_step_size or loss.langevin_step_size,
                               z0_init=start, generator=g)
 
+    stage("plans")
     plans = [plan(torch.full((n_top,), float(target_return)), w) for w in weights]
     matched = [plan(y_top, w) for w in weights]
     # the top trajectories' baseline: the mean over prior_draws prior plans (one draw made the gains
     # noisy by +-0.03 nats/step on 32 maze trajectories), from draws of its own, so that it does not
     # depend on how many plans were drawn before it
+    stage("scores")
     g_prior = torch.Generator().manual_seed(seed + 1)
     lp_top_prior = torch.stack([
         action_log_prob_per_step(loss, top, _z(loss, torch.randn((n_top, *loss.latent_shape), generator=g_prior)))
@@ -284,6 +297,8 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
             plan_gain_top_matched=float((action_log_prob_per_step(loss, top, _z(loss, z0_matched))
                                          - lp_top_prior).mean()),
         ))
+    bar.update()
+    bar.close()
     return out if several else out[0]
 
 
@@ -291,7 +306,7 @@ def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_tra
                      guidance_weight: float | Sequence[float] = 1.0, plan_init: torch.Tensor | None = None,
                      plan_bank: tuple | None = None, plan_bank_k: int = 16, plan_bank_start_k: int = 0,
                      plan_steps: int = 20,
-                     plan_step_size: float | None = None, seed: int = 0) -> PlanDiagnostics:
+                     plan_step_size: float | None = None, seed: int = 0, progress: bool = False) -> PlanDiagnostics:
     """:func:`plan_diagnostics` on ``n_traj`` random trajectories of ``heldout`` (or of ``dataset``, the
     training data, when there is no held-out set) and on its ``n_top`` best ones."""
     source = dataset if heldout is None else heldout
@@ -301,26 +316,97 @@ def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_tra
     return plan_diagnostics(loss, source.data[rows], top=source.data[top], target_return=target_return,
                             guidance_weight=guidance_weight, plan_init=plan_init, plan_bank=plan_bank,
                             plan_bank_k=plan_bank_k, plan_bank_start_k=plan_bank_start_k, plan_steps=plan_steps,
-                            plan_step_size=plan_step_size, seed=seed)
+                            plan_step_size=plan_step_size, seed=seed, progress=progress)
+
+
+def diagnose_run(loss, cfg, dataset, *, target_return: float, starts: dict, heldout=None, seed: int = 0,
+                 guidance_weights: Sequence[float] | None = None, n_traj: int = 128, plan_steps: int | None = None,
+                 plan_step_size: float | None = None, progress: bool = False) -> list[PlanDiagnostics]:
+    """The plan diagnostics of a training run, as ``examples/lpt_d4rl.py`` reports them and
+    ``python -m torchrl_lpt.diagnostics`` recomputes them from the checkpoint: one
+    :class:`PlanDiagnostics` per guidance weight (default ``cfg.guidance_weight`` and
+    ``cfg.guidance_weight_ei``: LPT and LPT-EI), on ``heldout`` when there is one, with the
+    run's planning sampler and ``starts`` (:func:`~torchrl_lpt.factory.plan_starts`) and the run's seed.
+    The same arguments give the same figures (every draw is seeded)."""
+    weights = (cfg.guidance_weight, cfg.guidance_weight_ei) if guidance_weights is None else guidance_weights
+    return diagnose_dataset(loss, dataset, heldout=heldout, target_return=target_return, n_traj=n_traj,
+                            guidance_weight=tuple(weights), plan_init=starts["init_chain"],
+                            plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k,
+                            plan_bank_start_k=cfg.plan_bank_start_k,
+                            plan_steps=cfg.plan_langevin_steps if plan_steps is None else plan_steps,
+                            plan_step_size=plan_step_size or cfg.plan_step_size, seed=seed, progress=progress)
+
+
+# Below this many nats per step of plan information gain the generator is said to ignore its plan: an
+# ignored plan measured +0.0003 on maze2d-umaze, a used one +0.07 to +0.27 (docs/example.md).
+PLAN_USED_NATS = 0.01
+
+# Each figure of PlanDiagnostics in plain words, for --verbose and the CLI (docs/model.md says more).
+EXPLAINED = {
+    "info_gain": "how much better a trajectory's own plan z explains its actions than a random plan "
+                 "(nats per step; 0: the generator ignores z)",
+    "info_gain_future": "the same for a plan inferred from the first half of a trajectory and scored on its "
+                        "second half (the plan cannot have memorised those actions)",
+    "info_gain_other": "own plan against another trajectory's plan (nats per step)",
+    "info_gain_sq_error": "info_gain as the drop in squared action error per step (free of the likelihood's "
+                          "action_std)",
+    "chain_distance_ratio": "two posterior chains of one trajectory end this close, relative to chains of "
+                            "different trajectories (1: the plan does not depend on the trajectory)",
+    "energy_start": "-log p(z0 | trajectory, return) at the chains' noise start",
+    "energy_end": "... after the Langevin chain (lower: the chain found likelier plans)",
+    "target_return": "the return y the plans are made for",
+    "plan_return_pred": "the return the model predicts for its plan, r(U(z)); near y when planning reaches it",
+    "top_return_mean": "the mean return of the best trajectories of the set",
+    "top_posterior_return_pred": "the return predicted for those trajectories' own plans",
+    "plan_z0_norm": "||z0|| of the plans; far above posterior_z0_norm means off the plans the generator was "
+                    "trained on",
+    "posterior_z0_norm": "||z0|| of the trajectories' own plans",
+    "plan_gain_top": "how much better the plan for y explains the best trajectories' actions than a random plan "
+                     "(nats per step; > 0: planning for y moves the policy towards them)",
+    "plan_gain_top_matched": "the same with each best trajectory's plan made for its own return",
+    "posterior_gain_top_other": "another best trajectory's own plan on them: what a plan that knows only the "
+                                "return can hope for",
+    "posterior_gain_top": "their own plans: the ceiling",
+}
+
+
+def explain(d: PlanDiagnostics) -> str:
+    """Every figure of ``d`` on its own line with what it means (``--verbose``; docs/model.md)."""
+    lines = [f"  {name} = {getattr(d, name):+.4g}: {text}" for name, text in EXPLAINED.items()]
+    return "\n".join(lines + [f"  (n = {d.n_traj} trajectories; docs/model.md, \"Does the plan carry information?\")"])
+
+
+def plan_use_sentence(d: PlanDiagnostics) -> str:
+    """One plain sentence: does the generator use its plan, and does planning for y reach the best behaviour?"""
+    used = d.info_gain >= PLAN_USED_NATS
+    head = (f"The plan is used: a trajectory's own plan explains its actions better than a random plan "
+            f"(+{d.info_gain:.2f} nats per step)" if used else
+            f"The plan is ignored: a trajectory's own plan explains its actions no better than a random plan "
+            f"({d.info_gain:+.3f} nats per step, below {PLAN_USED_NATS}), so LPT acts like behaviour cloning")
+    if not used:
+        return head + "."
+    reach = ("moves the policy towards the best trajectories" if d.plan_gain_top >= PLAN_USED_NATS else
+             "does not move the policy towards the best trajectories")
+    return f"{head}; planning for y = {d.target_return:g} {reach} ({d.plan_gain_top:+.2f} nats per step)."
 
 
 def main(argv=None) -> int:
-    """``python -m torchrl_lpt.diagnostics CHECKPOINT [--dataset ID] [--heldout ID] [--root DIR] ...``."""
-    from .checkpoint import load_checkpoint
-    from dataclasses import replace
-
-    from .factory import plan_starts, resolve_target, training_split
-    from .data import TrajectoryDataset
-
+    """``python -m torchrl_lpt.diagnostics CHECKPOINT [--dataset ID] [--heldout ID] [--root DIR] ...``: the figures
+    ``examples/lpt_d4rl.py`` reported for the run (same split, weights, sampler and seed), or variations."""
     p = argparse.ArgumentParser(prog="python -m torchrl_lpt.diagnostics",
-                                description="Does a trained LPT's plan carry information? (posterior collapse check)")
+                                description="Does a trained LPT use its plan z? The plan diagnostics of a run, as "
+                                            "examples/lpt_d4rl.py reports them (docs/model.md).")
     p.add_argument("checkpoint", help="a checkpoint.pt written by training (examples/lpt_d4rl.py: RUN/seed*/checkpoint.pt)")
     p.add_argument("--dataset", default=None, help="Minari id of the training data (default: the checkpoint's source)")
-    p.add_argument("--heldout", default=None, help="Minari id of held-out trajectories (default: the training data)")
+    p.add_argument("--heldout", default=None, help="Minari id of held-out trajectories (default: the trajectories "
+                   "the run held out of --dataset, else the training data)")
     p.add_argument("--root", default=None, help="Minari root of --dataset (default $MINARI_DATASETS_PATH or ~/.minari/datasets)")
     p.add_argument("--heldout-root", default=None, help="Minari root of --heldout (default: --root)")
     p.add_argument("--target-return", default=None, help="planning target y: a number, 'data_max', 'ref_max', 'env_target'")
-    p.add_argument("--guidance-weight", type=float, default=1.0, help="w of the planning target (LPT-EI: > 1)")
+    p.add_argument("--guidance-weight", type=float, default=None,
+                   help="plan with this w alone (default: the checkpoint's guidance_weight, reported, and "
+                        "guidance_weight_ei, as the run did)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the diagnostics' draws (default: the run's)")
     p.add_argument("--plan-init", choices=("chain", "noise", "posteriors"), default=None,
                    help="start of the planning chain: the best training trajectory's chain, noise, or a posterior of "
                         "a training trajectory whose return is near the target (default: the checkpoint's plan_init)")
@@ -338,8 +424,8 @@ def main(argv=None) -> int:
                         "--plan-init chain scores the best training trajectory's own chain")
     p.add_argument("--plan-step-size", type=float, default=None,
                    help="planning Langevin step (default: the checkpoint's plan_step_size)")
-    p.add_argument("--n-traj", type=int, default=128)
-    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.add_argument("--n-traj", type=int, default=128, help="trajectories to diagnose (default 128, as the run)")
+    p.add_argument("--json", action="store_true", help="print the figures as JSON (those of the first weight)")
     args = p.parse_args(argv)
     if args.n_traj < 2:
         p.error(f"--n-traj must be >= 2, got {args.n_traj}")
@@ -347,15 +433,28 @@ def main(argv=None) -> int:
         p.error(f"--plan-steps must be >= 0, got {args.plan_steps}")
     if args.plan_step_size is not None and not (math.isfinite(args.plan_step_size) and args.plan_step_size > 0):
         p.error(f"--plan-step-size must be a finite number > 0, got {args.plan_step_size}")
+    from dataclasses import replace
+
+    from .checkpoint import load_checkpoint
+    from .data import TrajectoryDataset
+    from .factory import plan_starts, resolve_target, training_split
+
     torch.set_num_threads(1)
     try:
         loss, cfg, state = load_checkpoint(args.checkpoint)
         dataset_id = args.dataset or state["spec"].get("source")
+        print(f"reading {dataset_id} ...", file=sys.stderr, flush=True)
         dataset = TrajectoryDataset.from_minari(dataset_id, root=args.root)
         heldout = None if args.heldout is None else TrajectoryDataset.from_minari(
             args.heldout, root=args.heldout_root or args.root)
         dataset, split_heldout = training_split(dataset, int(state["spec"]["n_traj"]), repr(dataset_id))
-        heldout = split_heldout if heldout is None else heldout
+        if heldout is not None:
+            where = f"held-out trajectories of {args.heldout}"
+        elif split_heldout is not None:
+            heldout, where = split_heldout, (f"held-out trajectories ({len(split_heldout)} of {dataset_id} that the "
+                                             "run left out of training)")
+        else:
+            where = f"training trajectories of {dataset_id} (the run held none out)"
         target = resolve_target(args.target_return, cfg, {"return_max": float(dataset.returns.max())},
                                 dataset.ref_scores)
         cfg = replace(cfg, plan_init=args.plan_init or cfg.plan_init, plan_bank=args.plan_bank or cfg.plan_bank,
@@ -365,19 +464,20 @@ def main(argv=None) -> int:
         if cfg.plan_init != "posteriors" and (args.plan_bank_k is not None or args.plan_bank_start_k is not None):
             raise ValueError(f"--plan-bank-k and --plan-bank-start-k choose among posteriors: they need "
                              f"--plan-init posteriors (the plans start from {cfg.plan_init!r})")
+        seed = int(state.get("extra", {}).get("seed", 0)) if args.seed is None else args.seed
         starts = plan_starts(cfg, state["chains"], dataset.returns, loss=loss.eval(), dataset=dataset, targets=[target])
-        d = diagnose_dataset(loss, dataset, target_return=target, heldout=heldout, n_traj=args.n_traj,
-                             guidance_weight=args.guidance_weight, plan_init=starts["init_chain"],
-                             plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k,
-                             plan_bank_start_k=cfg.plan_bank_start_k,
-                             plan_steps=cfg.plan_langevin_steps if args.plan_steps is None else args.plan_steps,
-                             plan_step_size=args.plan_step_size or cfg.plan_step_size)
+        print(f"plan diagnostics on {where} (a minute or two on a CPU) ...", file=sys.stderr, flush=True)
+        d = diagnose_run(loss, cfg, dataset, target_return=target, starts=starts, heldout=heldout, seed=seed,
+                         guidance_weights=None if args.guidance_weight is None else (args.guidance_weight,),
+                         n_traj=args.n_traj, plan_steps=args.plan_steps, plan_step_size=args.plan_step_size,
+                         progress=True)[0]
     except (FileNotFoundError, KeyError, ValueError) as err:
         print(f"error: {err.args[0] if err.args else err}", file=sys.stderr)
         return 2
+    w = cfg.guidance_weight if args.guidance_weight is None else args.guidance_weight
     print(json.dumps(d.to_dict(), indent=2) if args.json else
-          f"{args.checkpoint} on {'held-out ' + args.heldout if args.heldout else 'training data ' + dataset_id}:\n"
-          + d.format())
+          f"{args.checkpoint}, plan diagnostics on {where}, plans for y={target:g} with w={w:g}:\n"
+          f"{plan_use_sentence(d)}\n{explain(d)}")
     return 0
 
 

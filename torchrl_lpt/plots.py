@@ -14,7 +14,7 @@ import torch
 
 from ._extras import require
 
-__all__ = ["require_plots", "learning_curve", "maze_trajectories", "latent_tsne", "posterior_z0", "score_intervals",
+__all__ = ["require_plots", "learning_curve", "maze_trajectories", "pointmaze_layout", "latent_tsne", "posterior_z0", "score_intervals",
            "paired_seeds"]
 
 
@@ -32,92 +32,135 @@ def require_plots() -> None:
     require("sklearn.manifold", "plots", "the latent t-SNE figure")
 
 
-def _save(fig, path) -> Path:
+def _save(fig, path, layout: bool = True) -> Path:
     plt = _pyplot()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
+    if layout:
+        fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
 
 def learning_curve(history: Sequence[dict], path, *, title: str = "") -> Path:
-    """Training losses (left) and evaluation score (right) against gradient steps.
-
-    The evaluation panel is drawn only when ``history`` holds evaluations (``--eval-every``
-    in the example); without them the figure is the training panel alone.
+    """Training losses against gradient steps: the action loss, and the return loss with the return head's
+    error on an axis of their own (their scales differ by orders of magnitude); the evaluation score in a
+    third panel when ``history`` holds evaluations (``--eval-every`` in the example).
 
     Args:
-        history: :attr:`~torchrl_lpt.train.TrainResult.history` (dicts with ``step`` and metrics).
+        history: :attr:`~torchrl_lpt.train.TrainResult.history` (dicts with ``step`` and metrics; training
+            metrics every ``log_every`` steps).
     """
     plt = _pyplot()
-    evals = []
-    for key in ("eval/normalized_score", "eval/return_mean"):
-        evals = [(h["step"], h[key]) for h in history if key in h]
+
+    def series(key):
+        return [(h["step"], h[key]) for h in history if key in h]
+
+    evals, eval_key = [], None
+    for eval_key in ("eval/normalized_score", "eval/return_mean"):
+        evals = series(eval_key)
         if evals:
             break
-    fig, axes = plt.subplots(1, 2 if evals else 1, figsize=(10, 3.6) if evals else (5.5, 3.6), squeeze=False)
-    ax_l = axes[0, 0]
-    for key, label in (("train/loss_action", "loss_action"), ("train/loss_return", "loss_return"),
-                       ("train/return_error", "|r(z) - y|")):
-        pts = [(h["step"], h[key]) for h in history if key in h]
-        if pts:
-            ax_l.plot(*zip(*pts), label=label)
-    ax_l.set_xlabel("gradient step")
-    ax_l.set_yscale("symlog", linthresh=1e-2)
-    ax_l.legend()
-    ax_l.set_title("training")
+    n = 3 if evals else 2
+    fig, axes = plt.subplots(1, n, figsize=(4.6 * n, 3.6), squeeze=False)
+    ax_a, ax_r = axes[0, 0], axes[0, 1]
+    pts = series("train/loss_action")
+    if pts:
+        ax_a.plot(*zip(*pts), marker="." if len(pts) < 30 else None, color="C0")
+    ax_a.set(xlabel="gradient step", ylabel="action loss (-log p(a | s, z), per step)",
+             title="generator: lower is better")
+    pts = series("train/loss_return")
+    if pts:
+        ax_r.plot(*zip(*pts), color="C1", label="return loss")
+    ax_r.set(xlabel="gradient step", ylabel="return loss (-log p(y | z))", title="return head")
+    ax_r.tick_params(axis="y", colors="C1")
+    err = series("train/return_error")
+    if err:
+        ax_e = ax_r.twinx()
+        ax_e.plot(*zip(*err), color="C2", ls="--", label="|r(z) - y|")
+        ax_e.set_ylabel("|r(z) - y|, return units", color="C2")
+        ax_e.tick_params(axis="y", colors="C2")
+        lines = ax_r.get_lines() + ax_e.get_lines()
+        ax_r.legend(lines, [ln.get_label() for ln in lines], fontsize=8, loc="upper right")
     if evals:
-        ax_r = axes[0, 1]
-        ax_r.plot(*zip(*evals), marker="o", label=key.split("/")[1])
-        ax_r.set_xlabel("gradient step")
-        ax_r.set_title("evaluation")
-        ax_r.legend()
+        ax_v = axes[0, 2]
+        ax_v.plot(*zip(*evals), marker="o")
+        ax_v.set(xlabel="gradient step", ylabel=eval_key.split("/")[1].replace("_", " "), title="evaluation")
     if title:
         fig.suptitle(title)
     return _save(fig, path)
 
 
-def _draw_maze(ax, maze_name: str) -> np.ndarray:
-    """Walls as grey squares, the goal as a star; returns the goal ``[2]``."""
-    plt = _pyplot()
+def pointmaze_layout(maze_name: str):
+    """The gymnasium-robotics ``Maze`` of one of the package's mazes (``maze2d-umaze``, ...), and its goal ``[2]``."""
     from .envs.pointmaze import make_pointmaze_env, maze_task
 
     maze = make_pointmaze_env(maze_name, eval=True).unwrapped.maze
+    return maze, maze.cell_rowcol_to_xy(np.array(maze_task(maze_name).goal_cell))
+
+
+def _goal_cells(maze) -> list[np.ndarray]:
+    """The fixed goal cells of a maze map (``"g"`` / ``"G"``), as ``[2]`` positions; none when goals are drawn
+    per episode."""
+    return [maze.cell_rowcol_to_xy(np.array([r, c])) for r, row in enumerate(maze.maze_map)
+            for c, cell in enumerate(row) if isinstance(cell, str) and cell.lower() == "g"]
+
+
+def _draw_maze(ax, maze, goals) -> None:
+    """Walls as grey squares, the goals as stars."""
+    plt = _pyplot()
     size = maze.maze_size_scaling
     for r, row in enumerate(maze.maze_map):
         for c, cell in enumerate(row):
             if cell == 1:
                 x, y = maze.cell_rowcol_to_xy(np.array([r, c]))
                 ax.add_patch(plt.Rectangle((x - size / 2, y - size / 2), size, size, color="0.75"))
-    goal = maze.cell_rowcol_to_xy(np.array(maze_task(maze_name).goal_cell))
-    ax.plot(*goal, marker="*", color="gold", markersize=18, markeredgecolor="k", zorder=5)
+    for goal in goals:
+        ax.plot(*goal, marker="*", color="gold", markersize=18, markeredgecolor="k", zorder=5)
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
     ax.autoscale_view()
-    return goal
 
 
-def maze_trajectories(maze_name: str, train_xy: Sequence[np.ndarray], rollout_xy: Sequence[np.ndarray], path, *,
-                      titles=("training data", "LPT")) -> Path:
-    """Paper Fig. 2: training trajectories (left) vs LPT rollouts (right) in the maze.
+def maze_trajectories(maze, train_xy: Sequence[np.ndarray], rollout_xy: Sequence[np.ndarray], path, *,
+                      titles=("training data", "LPT"), goal=None) -> Path:
+    """Paper Fig. 2: training trajectories (left) vs LPT rollouts (right) in the maze, with a legend.
 
     Args:
+        maze: the name of one of the package's mazes (``"maze2d-umaze"``), or any PointMaze's gymnasium-robotics
+            ``Maze`` (``env.unwrapped.maze``: a Minari PointMaze dataset's env, a custom ``maze_map``).
         train_xy, rollout_xy: lists of ``[T_i, 2]`` point positions.
+
+    Keyword Args:
+        goal: ``[2]``, the goal to mark (default: our maze's goal, or the map's ``"g"`` cells).
     """
     plt = _pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4.5))
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    if isinstance(maze, str):
+        maze, our_goal = pointmaze_layout(maze)
+        goal = our_goal if goal is None else goal
+    goals = _goal_cells(maze) if goal is None else [np.asarray(goal)]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.9))
     for ax, paths, title in zip(axes, (train_xy, rollout_xy), titles):
-        _draw_maze(ax, maze_name)
+        _draw_maze(ax, maze, goals)
         colors = plt.cm.viridis(np.linspace(0, 1, max(len(paths), 1)))
         for xy, col in zip(paths, colors):
             xy = np.asarray(xy)
             ax.plot(xy[:, 0], xy[:, 1], color=col, lw=1.2)
             ax.plot(xy[0, 0], xy[0, 1], "o", color=col, ms=4)
-        ax.set_title(title)
-    return _save(fig, path)
+        ax.set_title(title, fontsize=10)
+    handles = [Line2D([], [], color=plt.cm.viridis(0.5), lw=1.2, label="a trajectory (one colour each)"),
+               Line2D([], [], color=plt.cm.viridis(0.5), marker="o", ls="", ms=4, label="its start"),
+               Patch(color="0.75", label="wall")]
+    if goals:
+        handles.append(Line2D([], [], marker="*", color="gold", markeredgecolor="k", ls="", ms=12, label="goal"))
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    return _save(fig, path, layout=False)
 
 
 @torch.no_grad()
@@ -145,7 +188,10 @@ def latent_tsne(z0_train, z0_plan, z_train, z_plan, path, *, train_returns=None,
         ax.set_title(title)
         ax.legend(loc="best", fontsize=8)
         if c is not None:
-            fig.colorbar(sc, ax=ax, label="return y")
+            fig.colorbar(sc, ax=ax, label="return y of the trajectory")
+    fig.suptitle("Plans (x) against the plans inferred for training trajectories (dots). Look for the x's among the "
+                 "high-return dots:\nthere planning for y finds the plans of trajectories that reached y; x's apart "
+                 "from every dot are plans the generator never saw.", fontsize=9)
     return _save(fig, path)
 
 

@@ -1,7 +1,7 @@
 """Training LPT on a :class:`~torchrl_lpt.data.TrajectoryDataset` (Algorithm 1), with checkpoints.
 
 * :class:`TrainingRun` -- Algorithm 1's loop in parts a script calls (``posterior``, ``mle_step``,
-  ``write_back_chains``), with resume, Ctrl-C, logging, evaluation and checkpoints around the steps.
+  ``write_back_chains``), with resume, Ctrl-C / SIGTERM, logging, evaluation and checkpoints around the steps.
 * :func:`train` -- that loop, in one call: AdamW, linear warm-up (then linear decay, as the official HF
   Trainer), global gradient-norm clipping (0.25, the official ``max_grad_norm``),
   persistent chains written back into the replay buffer, a periodic evaluation
@@ -43,7 +43,9 @@ from .objectives import LPTLoss
 
 __all__ = [
     "TrainResult",
+    "TrainingInterrupted",
     "TrainingRun",
+    "raise_on_sigterm",
     "train",
     # re-exported from torchrl_lpt.factory and torchrl_lpt.checkpoint (their old home)
     "dataset_spec",
@@ -61,31 +63,54 @@ __all__ = [
 ]
 
 
+class TrainingInterrupted(KeyboardInterrupt):
+    """Training stopped by a signal: ``signum`` is ``signal.SIGINT`` (Ctrl-C) or ``signal.SIGTERM`` (``kill PID``,
+    a scheduler's stop). A ``KeyboardInterrupt``, so that code written for Ctrl-C handles both; a command line
+    exits with ``128 + signum`` (130, 143), as a shell reports a process the signal killed."""
+
+    def __init__(self, message: str = "", signum: int = signal.SIGINT):
+        super().__init__(message)
+        self.signum = int(signum)
+
+
+def raise_on_sigterm(signum, frame):
+    """A SIGTERM handler that raises :class:`TrainingInterrupted` (outside training: a script's clean-up runs,
+    then it exits 143). :class:`TrainingRun` replaces it while it trains, as it replaces Python's default."""
+    raise TrainingInterrupted("terminated (SIGTERM)", signum)
+
+
 class _StopOnInterrupt:
-    """Ctrl-C (SIGINT) during training: the first one lets the current step finish, then
-    :func:`train` saves a checkpoint and raises ``KeyboardInterrupt``; a second one
-    interrupts at once. Installed only in the main thread, over Python's default handler."""
+    """Ctrl-C (SIGINT) or SIGTERM during training: the first one lets the current step finish, then
+    :class:`TrainingRun` saves a checkpoint and raises :class:`TrainingInterrupted`; a second one
+    stops at once, unsaved. Installed only in the main thread, and only over the default handlers
+    (Python's ``default_int_handler``, ``SIG_DFL`` or :func:`raise_on_sigterm` for SIGTERM): a job started
+    with ``&`` from a script has SIGINT ignored, and it stays ignored (``kill PID`` sends SIGTERM)."""
 
     def __init__(self):
         self.requested = False
-        self._previous = None
+        self.signum = None
+        self._previous = {}
 
     def __enter__(self):
-        if (threading.current_thread() is threading.main_thread()
-                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+        if threading.current_thread() is threading.main_thread():
+            for signum, defaults in ((signal.SIGINT, (signal.default_int_handler,)),
+                                     (signal.SIGTERM, (signal.SIG_DFL, raise_on_sigterm))):
+                if signal.getsignal(signum) in defaults:
+                    self._previous[signum] = signal.signal(signum, self._handle)
         return self
 
     def _handle(self, signum, frame):
         if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        print("\ninterrupted: saving a checkpoint after this step (Ctrl-C again to stop at once, unsaved)",
-              file=sys.stderr)
+            raise TrainingInterrupted("stopped at once, no checkpoint of this step", signum)
+        self.requested, self.signum = True, signum
+        how = "Ctrl-C" if signum == signal.SIGINT else "kill"
+        print(f"\n{signal.Signals(signum).name}: saving a checkpoint after this step ({how} again to stop at "
+              "once, unsaved)", file=sys.stderr, flush=True)
 
     def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
+        self._previous = {}
         return False
 
 
@@ -126,7 +151,7 @@ def train(
     eval_fn: Callable[[int, LPTLoss, dict], dict] | None = None,
     eval_every: int | None = None,
     logger=None,
-    log_every: int = 50,
+    log_every: int = 10,
     progress: bool = True,
     device: str | torch.device | None = None,
     data_parallel: bool | None = None,
@@ -163,8 +188,8 @@ def train(
         bf16: run the loss (Langevin posterior and MLE pass) under ``torch.autocast`` in bfloat16
             on ``device``; the parameters, optimizer and chains stay float32.
 
-    Ctrl-C: the step in progress finishes, the checkpoint is saved at it and
-    ``KeyboardInterrupt`` is raised; ``resume=True`` then continues as if never stopped
+    Ctrl-C or SIGTERM (``kill PID``): the step in progress finishes, the checkpoint is saved at it and
+    :class:`TrainingInterrupted` (a ``KeyboardInterrupt``, with the signal's ``signum``) is raised; ``resume=True`` then continues as if never stopped
     (data-parallel: every rank stops after the same step; a resume with another number of
     ranks keeps the model, optimizer and chains, and re-seeds the ranks' random streams).
 
@@ -201,7 +226,7 @@ class TrainingRun:
     AdamW and the schedule, the replay buffer with its chain columns, data parallelism when launched so
     (:mod:`torchrl_lpt.distributed`) and the state of the checkpoint to resume. The arguments are those of
     :func:`train`. Iterating yields the step numbers ``start, ..., total - 1``; after each step's body it
-    logs, evaluates and checkpoints on schedule, and stops after the step a Ctrl-C came in (the
+    logs, evaluates and checkpoints on schedule, and stops after the step a Ctrl-C or SIGTERM came in (the
     checkpoint saved, then ``KeyboardInterrupt``).
 
     Attributes:
@@ -213,7 +238,7 @@ class TrainingRun:
     """
 
     def __init__(self, dataset, cfg: LPTConfig, *, steps=None, seed=0, checkpoint=None, resume=False,
-                 checkpoint_every=None, eval_fn=None, eval_every=None, logger=None, log_every=50, progress=True,
+                 checkpoint_every=None, eval_fn=None, eval_every=None, logger=None, log_every=10, progress=True,
                  device=None, data_parallel=None, bf16=False):
         total = int(cfg.train_steps if steps is None else steps)
         if total < 0:
@@ -341,7 +366,7 @@ class TrainingRun:
         if self.checkpoint is None:
             return
         train_time = self.train_time() if train_time is None else train_time
-        columns, extra = self.chains(), {"history": self.history, "train_time_s": train_time}
+        columns, extra = self.chains(), {"history": self.history, "train_time_s": train_time, "seed": self.seed}
         if self.ddp is not None:  # collective: every rank takes part, rank 0 writes
             extra.update(rng_ranks=self.ddp.gather_rng(), world_size=self.ddp.world_size)
             if not self.main:
@@ -405,9 +430,9 @@ class TrainingRun:
         bar.close()
         if self._stopping():  # a whole step was taken: the checkpoint resumes there
             self.save(self._done)
-            raise KeyboardInterrupt(f"training interrupted after step {self._done} of {self.total}"
-                                    + (f"; checkpoint saved to {self.checkpoint}" if self.checkpoint
-                                       else " (no checkpoint path)"))
+            raise TrainingInterrupted(f"training interrupted after step {self._done} of {self.total}"
+                                      + (f"; checkpoint saved to {self.checkpoint}" if self.checkpoint
+                                         else " (no checkpoint path)"), self._stop.signum or signal.SIGINT)
 
     def finish(self) -> TrainResult:
         """After the last step: the final evaluation (unless the last step had one) and checkpoint; under

@@ -3,16 +3,46 @@ import pytest
 from torchrl_lpt import plots
 
 
-def test_learning_curve_has_an_evaluation_panel_only_with_evaluations(monkeypatch, tmp_path):
+def test_learning_curve_labels_its_axes_and_gives_the_return_loss_its_own(monkeypatch, tmp_path):
     figures = []
-    monkeypatch.setattr(plots, "_save", lambda fig, path: figures.append(fig))
+    monkeypatch.setattr(plots, "_save", lambda fig, path, **kw: figures.append(fig))
     train_only = [{"step": s, "train/loss_action": 1 / s, "train/loss_return": 0.5, "train/return_error": 0.1}
-                  for s in (50, 100)]
-    plots.learning_curve(train_only, tmp_path / "a.png")  # --eval-every 0: before, an empty 0-1 panel
+                  for s in range(10, 260, 10)]
+    plots.learning_curve(train_only, tmp_path / "a.png")  # --eval-every 0: no evaluation panel
     plots.learning_curve(train_only + [{"step": 100, "eval/normalized_score": 12.0}], tmp_path / "b.png")
-    assert [len(f.axes) for f in figures] == [1, 2]
-    assert [a.get_title() for a in figures[1].axes] == ["training", "evaluation"]
-    assert figures[1].axes[1].lines[0].get_ydata().tolist() == [12.0]
+    action, ret, error = figures[0].axes  # the return error on the return panel's twin axis
+    assert action.get_ylabel().startswith("action loss") and ret.get_ylabel().startswith("return loss")
+    assert error.get_ylabel().startswith("|r(z) - y|") and action.get_xlabel() == ret.get_xlabel() == "gradient step"
+    assert len(action.lines[0].get_xdata()) == 25 and action.lines[0].get_ydata()[0] == pytest.approx(0.1)
+    assert ret.lines[0].get_ydata().tolist() == [0.5] * 25
+    evaluation = [a for a in figures[1].axes if a.get_title() == "evaluation"]
+    assert len(figures[1].axes) == 4 and evaluation[0].lines[0].get_ydata().tolist() == [12.0]
+    assert evaluation[0].get_ylabel() == "normalized score"
+
+
+def test_maze_figure_has_a_legend_and_draws_any_pointmaze_layout(monkeypatch, tmp_path):
+    """A Minari PointMaze dataset with its own maze_map (here on PointMaze_UMaze-v3) gets the figure too."""
+    pytest.importorskip("gymnasium_robotics")
+    import gymnasium as gym
+    import numpy as np
+
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+    layout = [[1, 1, 1, 1, 1], [1, 0, 0, "g", 1], [1, 0, 1, 1, 1], [1, 0, 0, 0, 1], [1, 1, 1, 1, 1]]
+    maze = gym.make("PointMaze_UMaze-v3", maze_map=layout).unwrapped.maze
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path, **kw: figures.append(fig))
+    path = [np.array([[0.0, 0.0], [1.0, 1.0]])]
+    plots.maze_trajectories(maze, path, path, tmp_path / "m.png")
+    plots.maze_trajectories("maze2d-umaze", path, path, tmp_path / "u.png")
+    for fig in figures:
+        labels = [t.get_text() for legend in fig.legends for t in legend.get_texts()]
+        assert labels == ["a trajectory (one colour each)", "its start", "wall", "goal"]
+    walls = [p for p in figures[0].axes[0].patches]
+    assert len(walls) == sum(cell == 1 for row in layout for cell in row)  # the custom map's walls
+    goal = [ln for ln in figures[0].axes[0].lines if ln.get_marker() == "*"]
+    assert np.allclose(goal[0].get_xydata()[0], maze.cell_rowcol_to_xy(np.array([1, 3])))
 
 
 def test_score_intervals_draws_each_method_its_mean_seeds_and_interval(monkeypatch, tmp_path):
