@@ -107,6 +107,27 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_matches_an_uninterrupted_run(tmp_p
     torch.testing.assert_close(straight.chains()["z0_chain"], resumed.chains()["z0_chain"], rtol=0, atol=0)
 
 
+def test_sigterm_saves_a_checkpoint_as_ctrl_c_does(tmp_path):
+    """``kill PID`` (SIGTERM, what schedulers send) stops after the step in progress, saved, and says which signal."""
+    from torchrl_lpt.train import TrainingInterrupted
+
+    previous = signal.signal(signal.SIGTERM, signal.SIG_DFL)  # as in a fresh process
+    try:
+        def kill_at_step_2(step, loss, chains):
+            if step == 2:
+                signal.raise_signal(signal.SIGTERM)
+            return {}
+
+        ckpt = tmp_path / "checkpoint.pt"
+        with pytest.raises(TrainingInterrupted, match="interrupted after step 2 of 6; checkpoint saved") as stop:
+            train(toy(), CFG, steps=6, eval_every=1, checkpoint=ckpt, eval_fn=kill_at_step_2, progress=False)
+        assert stop.value.signum == signal.SIGTERM and isinstance(stop.value, KeyboardInterrupt)
+        assert read_checkpoint(ckpt)["step"] == 2 and read_checkpoint(ckpt)["extra"]["seed"] == 0
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handler restored
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def test_an_ignored_sigint_stays_ignored(tmp_path):
     """A job started in the background (SIGINT ignored) is not made interruptible by training."""
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)

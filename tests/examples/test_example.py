@@ -3,6 +3,7 @@ import contextlib
 import importlib.util
 import io
 import json
+import re
 import shlex
 import shutil
 
@@ -89,6 +90,57 @@ def test_diagnostics_cli_reads_the_run(smoke, capsys):
     assert "no checkpoint" in capsys.readouterr().err
 
 
+def test_diagnostics_cli_and_the_job_report_the_same_figures(smoke, capsys):
+    """The CLI recomputes the job's figures from the checkpoint: same held-out split, weights, sampler, seed."""
+    from torchrl_lpt.diagnostics import main as diagnose
+
+    root, out, result = smoke
+    assert diagnose([str(out / "seed0" / "checkpoint.pt"), "--root", str(root), "--json"]) == 0
+    cli_figures = json.loads(capsys.readouterr().out)
+    job_figures = json.loads((out / "results.json").read_text())["per_seed"]["0"]["diagnostics"]["LPT"]
+    assert cli_figures.keys() == job_figures.keys()
+    for key, value in job_figures.items():
+        assert cli_figures[key] == pytest.approx(value, abs=1e-6, nan_ok=True), key
+    assert diagnose([str(out / "seed0" / "checkpoint.pt"), "--root", str(root), "--n-traj", "4"]) == 0
+    text = capsys.readouterr().out
+    assert "plan diagnostics on held-out trajectories (" in text and "that the run left out of training" in text
+    assert "info_gain = " in text and "the generator ignores z" in text  # each figure explained
+    assert f"{out / 'seed0' / 'checkpoint.pt'}" in text and "training data" not in text
+    assert "held-out trajectories" in result["printed"]  # the job labels the same split alike
+
+
+def test_the_run_ends_with_a_plain_summary(smoke):
+    _, _, result = smoke
+    summary = result["summary"]
+    assert result["printed"].rstrip().endswith(summary)  # the last thing printed
+    lines = summary.splitlines()
+    assert lines[0] == "What this run found:"
+    assert re.fullmatch(r"- Score: LPT scores -?\d+\.\d \(one seed\) on a scale where 0 is a random policy and "
+                        r"100 is the waypoint controller that generated the data\. .*", lines[1])
+    assert re.fullmatch(r"- Success: LPT reaches the goal in \d+% of its 2 evaluation episodes\.", lines[2])
+    assert re.match(r"- Plan: the generator (uses|ignores) its plan z", lines[3])
+    assert lines[4].startswith("- Against the baselines: the best in this table is ")
+    assert "r(U(z))" not in summary and "||z0||" not in summary and "energy" not in summary  # no internal terms
+    assert "r(U(z))" not in result["printed"]  # the detailed figures are behind --verbose (and in results.json)
+
+
+def test_verbose_explains_each_diagnostic_once(smoke, tmp_path):
+    root, _, _ = smoke
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        example.main(no_baselines(tiny_args(root, tmp_path / "run", "--no-plots", "--verbose")))
+    text = printed.getvalue()
+    from torchrl_lpt.diagnostics import EXPLAINED
+
+    assert all(text.count(f"  {name} = ") == 1 for name in EXPLAINED) and "docs/model.md" in text
+
+
+def test_the_preset_line_says_which_field_matched(smoke):
+    _, _, result = smoke
+    assert ("preset maze2d-umaze: picked because the dataset id 'torchrl_lpt/maze2d-umaze-v0' contains "
+            "'maze2d-umaze' (choose another with --preset NAME)") in result["printed"]
+
+
 def test_diagnostics_cli_plans_from_the_chain_or_from_noise(smoke, capsys):
     from torchrl_lpt.diagnostics import main as diagnose
 
@@ -140,13 +192,15 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     assert "need --plan-init posteriors" in capsys.readouterr().err
     # the example, trained with plan_init=posteriors: the actors get a bank of the trajectories near the target
     made = []
-    real = example.make_actor
+    from torchrl_lpt import diagnostics as diagnostics_module, factory
+
+    real = factory.make_actor
 
     def spy(*args, **kw):
         made.append(kw)
         return real(*args, **kw)
 
-    monkeypatch.setattr(example, "make_actor", spy)
+    monkeypatch.setattr(factory, "make_actor", spy)  # the example imports it when it runs
     with contextlib.redirect_stdout(io.StringIO()):
         result = example.main(no_baselines(tiny_args(root, tmp_path / "run", "plan_init=posteriors", "plan_bank_k=3")))
     final = made[-1]
@@ -162,13 +216,13 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     assert torch.equal(made[-1]["plan_bank"][0], chains["z0_chain"][valid])  # plan_bank=chains: the stored chains
     # plan_bank_start_k: the bank carries each trajectory's first observation, and the actors draw near the start
     made.clear()
-    diagnosed, real_diagnose = [], example.diagnose_dataset
+    diagnosed, real_diagnose = [], diagnostics_module.diagnose_dataset
 
     def diagnose_spy(*args, **kw):
         diagnosed.append(kw)
         return real_diagnose(*args, **kw)
 
-    monkeypatch.setattr(example, "diagnose_dataset", diagnose_spy)
+    monkeypatch.setattr(diagnostics_module, "diagnose_dataset", diagnose_spy)
     with contextlib.redirect_stdout(io.StringIO()):
         example.main(no_baselines(tiny_args(root, tmp_path / "run3", "plan_init=posteriors", "plan_bank_k=3",
                                             "plan_bank_start_k=2")))
@@ -422,9 +476,10 @@ def test_dataset_preset_and_target_errors_come_before_any_work(tmp_path, capsys)
 
 def test_extreme_target_is_refused_before_training(smoke, tmp_path):
     root, _, _ = smoke
-    with pytest.raises(ValueError, match=r"target return y=1e\+06 is .* return scales"):
-        example.main(tiny_args(root, tmp_path, "--target-return", "1e6"))
-    assert not (tmp_path / "seed0").exists()
+    with pytest.raises(ValueError, match=r"--target-return 1e\+06 is far outside the returns of .* plans for "
+                                         r"targets in \[-10000, 10000\] only"):
+        example.main(tiny_args(root, tmp_path / "run", "--target-return", "1e6"))
+    assert not (tmp_path / "run").exists()  # refused before the run folder is made
 
 
 def test_a_finished_run_is_not_overwritten_without_force(smoke, tmp_path, capsys):
