@@ -353,7 +353,7 @@ EXPLAINED = {
     "chain_distance_ratio": "two posterior chains of one trajectory end this close, relative to chains of "
                             "different trajectories (1: the plan does not depend on the trajectory)",
     "energy_start": "-log p(z0 | trajectory, return) at the chains' noise start",
-    "energy_end": "... after the Langevin chain (lower: the chain found likelier plans)",
+    "energy_end": "the same after the Langevin chain (below energy_start: the chain found likelier plans)",
     "target_return": "the return y the plans are made for",
     "plan_return_pred": "the return the model predicts for its plan, r(U(z)); near y when planning reaches it",
     "top_return_mean": "the mean return of the best trajectories of the set",
@@ -372,7 +372,8 @@ EXPLAINED = {
 
 def explain(d: PlanDiagnostics) -> str:
     """Every figure of ``d`` on its own line with what it means (``--verbose``; docs/model.md)."""
-    lines = [f"  {name} = {getattr(d, name):+.4g}: {text}" for name, text in EXPLAINED.items()]
+    lines = [f"  {name} = {getattr(d, name):{'+' if 'gain' in name else ''}.4g}: {text}"
+             for name, text in EXPLAINED.items()]
     return "\n".join(lines + [f"  (n = {d.n_traj} trajectories; docs/model.md, \"Does the plan carry information?\")"])
 
 
