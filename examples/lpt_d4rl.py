@@ -746,11 +746,11 @@ def cli(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     previous = None
     try:
-        if "-h" not in argv and "--help" not in argv:
-            from torchrl_lpt.train import raise_on_sigterm
+        parse_args(argv)  # --help and argparse's errors first, before anything is imported
+        from torchrl_lpt.train import raise_on_sigterm
 
-            if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
-                previous = signal.signal(signal.SIGTERM, raise_on_sigterm)
+        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:  # SIGTERM outside training: exit 143, said so
+            previous = signal.signal(signal.SIGTERM, raise_on_sigterm)
         main(argv)
     except KeyboardInterrupt as err:
         signum = getattr(err, "signum", signal.SIGINT)

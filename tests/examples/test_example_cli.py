@@ -98,3 +98,45 @@ def test_sigterm_during_training_saves_and_prints_the_resume_command(tmp_path):
     step = torch.load(tmp_path / "run" / "seed0" / "checkpoint.pt", weights_only=False)["step"]
     assert 0 < step < 100000 and f"interrupted after step {step} of 100000" in text
     assert "stopped by SIGTERM" in text and "Continue with:\n  python examples/lpt_d4rl.py --resume " in text
+
+
+def test_a_minari_pointmaze_dataset_with_its_own_maze_map_gets_the_maze_figure(tmp_path):
+    """The maze figure comes from the dataset's env spec, so any PointMaze layout is drawn, not only ours."""
+    import gymnasium as gym
+    import gymnasium_robotics
+    import numpy as np
+
+    from torchrl_lpt import plots
+    from torchrl_lpt.data import TrajectoryDataset
+    from torchrl_lpt.data.minari_io import write_minari_dataset
+
+    gym.register_envs(gymnasium_robotics)
+    layout = [[1, 1, 1, 1, 1], [1, 0, 0, "g", 1], [1, 0, 1, 1, 1], [1, "r", 0, 0, 1], [1, 1, 1, 1, 1]]
+    env = gym.make("PointMaze_UMaze-v3", maze_map=layout, max_episode_steps=8)
+    episodes = []
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        observations, actions = [obs], []
+        for _ in range(8):
+            actions.append(env.action_space.sample())
+            observations.append(env.step(actions[-1])[0])
+        episodes.append({"observations": {k: np.stack([o[k] for o in observations]) for k in obs},
+                         "actions": np.stack(actions), "rewards": np.arange(8) * 0.0 + seed,
+                         "terminations": np.zeros(8, bool), "truncations": np.arange(8) == 7, "seed": seed})
+    write_minari_dataset("me/umaze-custom-v0", episodes, root=tmp_path, observation_space=env.observation_space,
+                         action_space=env.action_space, env_spec=env.spec, eval_env_spec=env.spec)
+    dataset = TrajectoryDataset.from_minari("me/umaze-custom-v0", root=tmp_path)
+    _, maze = example.env_factory(dataset, "me/umaze-custom-v0", tmp_path)
+    assert [list(row) for row in maze.maze_map] == layout  # the dataset's own layout, from its env spec
+    xy = [dataset.data["observation"][i, : int(dataset.lengths[i]), :2].numpy() for i in range(3)]
+    assert plots.maze_trajectories(maze, xy, xy, tmp_path / "maze.png").stat().st_size > 1000
+    # no preset name in the id: the env id picked it, and the run says so
+    args = example.parse_args(["--dataset", "me/umaze-custom-v0", "--root", str(tmp_path), "--no-plots"])
+    env_spec, _ = example.dataset_env_spec(args)
+    cfg, _ = example.make_config(args, "me/umaze-custom-v0", env_spec)
+    assert example.preset_reason(args, "me/umaze-custom-v0", env_spec, cfg) == (
+        "preset maze2d-umaze: picked because the dataset's env id 'PointMaze_UMaze-v3' contains 'pointmaze_umaze' "
+        "(choose another with --preset NAME)")
+    args.preset = "generic"
+    assert example.preset_reason(args, "me/umaze-custom-v0", env_spec, example.make_config(args, "x", env_spec)[0]) \
+        == "preset generic: given by --preset"
