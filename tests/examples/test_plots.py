@@ -141,3 +141,15 @@ def test_aggregate_gives_each_diagnostic_its_interval_over_seeds(tmp_path):
     assert f"| `plan_gain_top` | +0.03 | [{lo:+.3g}, {hi:+.3g}] | 0.01, 0.05, 0.03, 0.02, 0.04 |" in text
     assert "| `posterior_gain_top_other` | +0.035 |" in text and "nan, 0.05, 0.03" in text
     assert "`info_gain`" not in text  # no seed has it
+
+
+def test_tsne_says_what_to_look_for(monkeypatch, tmp_path):
+    pytest.importorskip("sklearn")
+    import torch
+
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path, **kw: figures.append(fig))
+    z0, plan = torch.randn(20, 2, 3), torch.randn(4, 2, 3)
+    plots.latent_tsne(z0, plan, z0, plan, tmp_path / "t.png", train_returns=torch.arange(20.0).numpy())
+    title = figures[0]._suptitle.get_text()
+    assert "Look for the x's among the high-return dots" in title and "never saw" in title
