@@ -350,6 +350,8 @@ EXPLAINED = {
     "info_gain_other": "own plan against another trajectory's plan (nats per step)",
     "info_gain_sq_error": "info_gain as the drop in squared action error per step (free of the likelihood's "
                           "action_std)",
+    "chain_distance_same": "mean distance ||z0_a - z0_b|| between two posterior chains of the same trajectory",
+    "chain_distance_cross": "the same between chains of different trajectories",
     "chain_distance_ratio": "two posterior chains of one trajectory end this close, relative to chains of "
                             "different trajectories (1: the plan does not depend on the trajectory)",
     "energy_start": "-log p(z0 | trajectory, return) at the chains' noise start",
