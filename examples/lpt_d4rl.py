@@ -205,33 +205,59 @@ def dataset_env_spec(args):
 
 def check_inputs(args) -> None:
     """What parse_args cannot see, checked before any work: the dataset exists (a generator or a
-    local Minari id), the preset, the overrides and the planning target make a config, and the run
-    folder is free (or --resume / --force says what to do with the run in it). Nothing is written."""
+    local Minari id), the preset, the overrides and the planning target make a config, the target is
+    within reach when the data's return statistics are on disk already, and the run folder is free
+    (or --resume / --force says what to do with the run in it). Nothing is read but metadata, nothing written."""
     from torchrl_lpt.factory import resolve_target
 
     env_spec, refs = dataset_env_spec(args)
     cfg, _ = make_config(args, args.dataset, env_spec)
-    resolve_target(args.target_return, cfg, {"return_max": 0.0}, refs)
+    source, stored = stored_return_stats(args)
+    stats = None if stored is None else stored["return_stats"]
+    target = resolve_target(args.target_return, cfg, {"return_max": 0.0 if stats is None else stats["max"]}, refs)
+    if stored is not None:  # the data's statistics, from its metadata: the load-time check, before the load
+        scale = {None: stored["return_scale"], "std": stats["std"]}.get(cfg.return_scale, cfg.return_scale)
+        check_target_range(target, source, stats, return_loc=0.0, return_scale=float(scale))
     check_run_folder(Path(args.out), args)
 
 
-def check_target(target: float, dataset, cfg, source: str) -> None:
-    """Refuse a planning target the model cannot plan for, in the data's units: its returns' range and
-    the interval planning accepts (checked once the data is read, before the run folder is touched)."""
-    from torchrl_lpt.factory import dataset_spec, return_scale
+def stored_return_stats(args) -> tuple[str, dict | None]:
+    """``(dataset id, metadata)`` with the ``return_stats`` and ``return_scale`` our generators store, when the
+    dataset is on disk (a generator's: once generated); the metadata is None otherwise."""
+    from torchrl_lpt.data import minari_io
+    from torchrl_lpt.generators import GENERATORS, get_generator
+
+    source = get_generator(args.dataset).dataset_id(args.dataset) if args.dataset in GENERATORS else args.dataset
+    if not minari_io.dataset_exists(source, args.root):
+        return source, None
+    ours = minari_io.read_metadata(source, args.root).get("torchrl_lpt") or {}
+    return source, ours if {"return_stats", "return_scale"} <= set(ours) else None
+
+
+def check_target_range(target: float, source: str, stats: dict, *, return_loc: float, return_scale: float) -> None:
+    """Refuse a planning target the model cannot plan for, in the data's units: the returns' range
+    (``stats``: min, max, mean, std) and the interval planning accepts."""
     from torchrl_lpt.langevin import MAX_TARGET_SCALES, check_plan_target
 
-    scale = return_scale(dataset_spec(dataset), cfg)
     try:
-        check_plan_target(target, dataset.return_loc, scale)
+        check_plan_target(target, return_loc, return_scale)
     except ValueError:
-        r = dataset.returns.float()
-        lo, hi = dataset.return_loc - MAX_TARGET_SCALES * scale, dataset.return_loc + MAX_TARGET_SCALES * scale
+        lo, hi = return_loc - MAX_TARGET_SCALES * return_scale, return_loc + MAX_TARGET_SCALES * return_scale
         raise ValueError(
-            f"--target-return {target:g} is far outside the returns of {source}: they run from {float(r.min()):g} to "
-            f"{float(r.max()):g} (mean {float(r.mean()):.3g}, std {float(r.std()):.3g}), and this model plans for "
-            f"targets in [{lo:g}, {hi:g}] only. Aim near the data's best return (--target-return data_max, the "
-            "default); to exploit, LPT-EI plans with a larger guidance weight") from None
+            f"--target-return {target:g} is far outside the returns of {source}: they run from {stats['min']:g} to "
+            f"{stats['max']:g} (mean {stats['mean']:.3g}, std {stats['std']:.3g}), and this model plans for targets in "
+            f"[{lo:g}, {hi:g}] only. Aim near the data's best return (--target-return data_max, the default); to "
+            "exploit, LPT-EI plans with a larger guidance weight") from None
+
+
+def check_target(target: float, dataset, cfg, source: str) -> None:
+    """:func:`check_target_range` on the training data (read), before the run folder is touched."""
+    from torchrl_lpt.factory import dataset_spec, return_scale
+
+    r = dataset.returns.double()
+    stats = {"min": float(r.min()), "max": float(r.max()), "mean": float(r.mean()), "std": float(r.std())}
+    check_target_range(target, source, stats, return_loc=dataset.return_loc,
+                       return_scale=return_scale(dataset_spec(dataset), cfg))
 
 
 RUN_FILES = ("results.md", "results.json", "maze_trajectories.png", "latent_tsne.png")

@@ -140,3 +140,19 @@ def test_a_minari_pointmaze_dataset_with_its_own_maze_map_gets_the_maze_figure(t
     args.preset = "generic"
     assert example.preset_reason(args, "me/umaze-custom-v0", env_spec, example.make_config(args, "x", env_spec)[0]) \
         == "preset generic: given by --preset"
+
+
+def test_a_far_target_on_data_already_on_disk_is_refused_before_the_data_is_read(tmp_path, capsys, monkeypatch):
+    from torchrl_lpt.data import TrajectoryDataset
+
+    root = tmp_path / "minari"
+    assert example.cli(["--root", str(root), "--out", str(tmp_path / "a"), *TINY, "--target-return", "1e9"]) == 2
+    capsys.readouterr()  # the first run generated the data, then refused
+
+    def no_read(*a, **k):
+        raise AssertionError("the dataset was read")
+
+    monkeypatch.setattr(TrajectoryDataset, "from_minari", no_read)
+    assert example.cli(["--root", str(root), "--out", str(tmp_path / "b"), *TINY, "--target-return", "1e9"]) == 2
+    assert "--target-return 1e+09 is far outside the returns of torchrl_lpt/maze2d-umaze-v0" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
