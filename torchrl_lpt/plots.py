@@ -159,7 +159,7 @@ def maze_trajectories(maze, train_xy: Sequence[np.ndarray], rollout_xy: Sequence
     if goals:
         handles.append(Line2D([], [], marker="*", color="gold", markeredgecolor="k", ls="", ms=12, label="goal"))
     fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.subplots_adjust(left=0.02, right=0.98, top=0.92, bottom=0.09, wspace=0.06)  # room for titles and legend
     return _save(fig, path, layout=False)
 
 
