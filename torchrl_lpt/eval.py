@@ -199,6 +199,7 @@ def evaluate(
             ``info["success"]``, where it has one; else no success rate), ``"info"`` (the same,
             an error without one), ``"reward"`` (``reward > 0`` at some step), or None.
         keep_rollouts: keep each round's rollout tensordict in the result.
+        progress: a tqdm bar over the env steps (the rounds' steps in all); the results do not depend on it.
 
     Returns:
         an :class:`EvalResult`.
@@ -222,9 +223,14 @@ def evaluate(
     try:
         env.set_seed(seed)
         rounds = math.ceil(episodes / n_envs)
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=rounds * max_steps, desc=f"evaluation ({episodes} episodes)", unit="step", leave=False,
+                   disable=not progress)
         for _ in range(rounds):
             with torch.no_grad():
-                roll = env.rollout(max_steps, policy, break_when_any_done=False, auto_reset=True)
+                roll = env.rollout(max_steps, policy, break_when_any_done=False, auto_reset=True,
+                                   callback=lambda *_: bar.update())
             done = roll.get(("next", "done")).reshape(n_envs, -1).bool()  # [n_envs, T]
             # steps of the first episode: up to and including the first done
             before = torch.cumsum(done.long(), -1) - done.long()
@@ -237,6 +243,7 @@ def evaluate(
                 successes.append(s)
             if keep_rollouts:
                 rollouts.append(roll)
+        bar.close()
     finally:
         env.close(raise_if_closed=False)
         if was_training and hasattr(policy, "train"):

@@ -156,3 +156,12 @@ def test_bootstrap_interval_brackets_the_mean_with_the_normal_theory_width():
     assert all(np.isnan(bootstrap_ci([3.0])))
     with pytest.raises(ValueError, match="at least one"):
         bootstrap_ci([])
+
+
+def test_a_progress_bar_counts_the_env_steps_and_changes_nothing(capsys):
+    kw = dict(episodes=3, n_envs=2, max_steps=7, seed=4, parallel=False)
+    actor = tiny_actor()
+    quiet, shown = evaluate(actor, SHORT_UMAZE, **kw), evaluate(actor, SHORT_UMAZE, progress=True, **kw)
+    assert np.array_equal(quiet.returns, shown.returns) and np.array_equal(quiet.lengths, shown.lengths)
+    err = capsys.readouterr().err
+    assert "evaluation (3 episodes)" in err and "/14 [" in err  # 2 rounds of 7 steps
