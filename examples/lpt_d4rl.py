@@ -62,8 +62,8 @@ SMALL = dict(hidden=64, n_heads=4, latent_dim=16, batch_size=16, langevin_steps=
 SMALL_DT = dict(hidden=64, n_layers=2, n_heads=1, batch_size=64, train_steps=600)
 # The small profile's generator is never shallower than its DT baseline, so that the two are compared
 # at one depth; with the paper's one layer (maze2d-umaze) LPT scored below the same model with two on
-# both U-mazes, 5 + 5 seeds (docs/example.md, "A second generator layer, confirmed", which also says
-# what the second layer costs the plan). `n_layers=1` restores the paper's depth.
+# both U-mazes, 5 + 5 seeds (docs/results.md, "maze2d-umaze" and "The stitching probe"; the study is in
+# experiments/LOG.md, "A second generator layer, confirmed", which also says what the layer costs the plan). `n_layers=1` restores the paper's depth.
 SMALL_MIN_LAYERS = SMALL_DT["n_layers"]
 # Baselines on the same trajectories (torchrl_lpt.baselines; docs/baselines.md): --baseline NAME ->
 # (table label, module, config-override prefix, small-profile config, DT conditioning).
@@ -614,7 +614,7 @@ def plain_summary(dataset, per_seed: dict, meta: dict) -> str:
     else:
         score = (f"- Score: LPT scores {lpt['score_mean']:.1f} ({over}) on a scale where 0 is a random policy and "
                  f"100 is {reference_policy(dataset)}. With {meta['train_steps']} gradient steps ({meta['profile']} "
-                 "profile) scores near 0 are usual; compare methods within this run (docs/example.md lists what we "
+                 "profile) scores near 0 are usual; compare methods within this run (docs/results.md lists what we "
                  "measured).")
     lines = ["What this run found:", score]
     if "success_mean" in lpt:

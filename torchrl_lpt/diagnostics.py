@@ -105,7 +105,7 @@ def unstable_guidance(plain: PlanDiagnostics, guided: PlanDiagnostics, return_st
     Raising ``w`` multiplies the return term's pull towards ``y``; a sampler that follows it brings
     ``r(U(z))`` closer. Farther means the chain overshot: with a return head that is sharp in ``z`` (e.g.
     ``return_scale="std"``) a step of the official size jumps past the target into the flat region where
-    the head predicts the data's common return, and stays there (docs/example.md, "maze2d-medium with
+    the head predicts the data's common return, and stays there (experiments/LOG.md, "maze2d-medium with
     the return at the data's spread"). A smaller ``plan_step_size`` with more ``plan_langevin_steps`` fixes it.
     """
     if not return_std >= 0:
@@ -119,7 +119,7 @@ def unstable_guidance(plain: PlanDiagnostics, guided: PlanDiagnostics, return_st
     return (f"the plans of the larger guidance weight predict r(U(z)) = {guided.plan_return_pred:.4g} for y = {y:g}, "
             f"farther from y than the smaller weight's ({plain.plan_return_pred:.4g}; ||z0|| {guided.plan_z0_norm:.2f} "
             f"against {plain.plan_z0_norm:.2f}): its planning chain overshoots. Plan with a smaller step and more "
-            f"steps, e.g. plan_step_size=<a tenth> plan_langevin_steps=<10x> (docs/example.md)")
+            f"steps, e.g. plan_step_size=<a tenth> plan_langevin_steps=<10x> (docs/model.md)")
 
 
 def action_log_prob_per_step(loss, batch: TensorDictBase, z: torch.Tensor,
@@ -338,7 +338,7 @@ def diagnose_run(loss, cfg, dataset, *, target_return: float, starts: dict, held
 
 
 # Below this many nats per step of plan information gain the generator is said to ignore its plan: an
-# ignored plan measured +0.0003 on maze2d-umaze, a used one +0.07 to +0.27 (docs/example.md).
+# ignored plan measured +0.0003 on maze2d-umaze, a used one +0.07 to +0.27 (docs/results.md).
 PLAN_USED_NATS = 0.01
 
 # Each figure of PlanDiagnostics in plain words, for --verbose and the CLI (docs/model.md says more).
