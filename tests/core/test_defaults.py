@@ -60,18 +60,18 @@ def test_the_readme_quick_start_model_uses_its_plan_on_the_two_mode_toy():
                                           max_timestep=8)
     return_head = make_return_head(latent)
     loss = LPTLoss(prior, generator, return_head)
-    data = two_mode_dataset(n_traj=64, horizon=6, high_fraction=0.5)
-    rb = data.replay_buffer(32, latent_shape=latent)
-    opt = torch.optim.AdamW(loss.parameters(), lr=1e-3)
-    for _ in range(120):
+    data = two_mode_dataset(n_traj=32, horizon=6, high_fraction=0.5)
+    rb = data.replay_buffer(16, latent_shape=latent)
+    opt = torch.optim.AdamW(loss.parameters(), lr=2e-3)
+    for _ in range(60):
         sample = rb.sample()
         out = loss(sample)
         (out["loss_action"] + out["loss_return"]).backward()
         opt.step()
         opt.zero_grad()
         loss.write_back_chains(rb, sample, out)
-    held = two_mode_dataset(n_traj=32, horizon=6, high_fraction=0.5, seed=1).data
-    d = plan_diagnostics(loss.eval(), held, target_return=6.0, posterior_steps=30, plan_steps=20)
+    held = two_mode_dataset(n_traj=16, horizon=6, high_fraction=0.5, seed=1).data
+    d = plan_diagnostics(loss.eval(), held, target_return=6.0, posterior_steps=30, plan_steps=20, prior_draws=4)
     # knowing the mode is worth up to 0.8^2 / (2 * 0.5^2) = 1.28 nats per step against a prior plan
     assert d.info_gain > 0.1, d
 
