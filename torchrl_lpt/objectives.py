@@ -232,6 +232,22 @@ class LPTLoss(LossModule):
         self.__dict__.pop("_out_keys_apparent", None)
         return self
 
+    def select_out_keys(self, *out_keys) -> "LPTLoss":
+        """Keep only ``out_keys`` in the output (TorchRL's ``select_out_keys``), and the sampled ``z0``
+        (``tensor_keys.z0``) whatever is selected: :meth:`write_back_chains` stores it into the persistent
+        chains, so a selection without it would break the next step's chain start."""
+        keys = list(out_keys)
+        if self.tensor_keys.z0 not in keys:
+            keys.append(self.tensor_keys.z0)
+        return super().select_out_keys(*keys)
+
+    @property
+    def functional(self) -> bool:
+        """False: the loss calls its modules with their own parameters (no ``*_params`` copies), so
+        ``get_stateful_net(name)`` is the module itself; ``TensorDict.from_module(loss)`` /
+        ``params.to_module(loss)`` swap all of them at once (``torch.func`` style)."""
+        return False
+
     # ------------------------------------------------------------------
     def _z(self, z0: torch.Tensor) -> torch.Tensor:
         """``U_alpha(z0)`` through the prior's keys."""
@@ -284,6 +300,11 @@ class LPTLoss(LossModule):
             y = y.squeeze(-1)
         if self.check_inputs:
             B = obs.shape[0]
+            dtype = self._dtype()
+            for key, value in ((k.observation, obs), (k.action, action)):
+                if value.is_floating_point() and value.dtype != dtype:
+                    raise TypeError(f"LPTLoss: {key!r} is {value.dtype} but the modules are {dtype}; cast the batch "
+                                    f"(batch.to({dtype})) or the loss (loss.to({value.dtype}))")
             if y.shape != (B,):
                 raise ValueError(f"LPTLoss: {k.return_!r} must be [B={B}] (one return per trajectory), got {tuple(y.shape)}")
             if not torch.isfinite(y).all():
