@@ -470,7 +470,9 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
     if warning:
         print(f"warning: seed {seed}, LPT-EI: {warning}")
     scores, rollouts = {}, {}
-    for label, w in (("LPT", cfg.guidance_weight), ("LPT-EI", cfg.guidance_weight_ei)):
+    # LPT-EI only where its weight can act: w enters through the planning Langevin steps (LPTConfig.guidance_acts)
+    planners = (("LPT", cfg.guidance_weight), ("LPT-EI", cfg.guidance_weight_ei))[:2 if cfg.guidance_acts else 1]
+    for label, w in planners:
         actor = make_actor(result.loss, cfg, target_return=target, guidance_weight=w, **starts)
         res = evaluate(actor, make_env, seed=seed, keep_rollouts=True, progress=True, **eval_kw)
         scores[label], rollouts[label] = res, res.rollouts
@@ -564,6 +566,7 @@ def write_table(out: Path, dataset, dataset_id, cfg, target, per_seed: dict, met
              f"n_traj={len(dataset)}, steps={int(dataset.lengths.sum())}, target y={target:g}, "
              f"{meta['episodes']} episodes per seed, {meta['train_steps']} gradient steps", "",
              "Budgets (gradient steps x batch; mean training wall time per seed): " + budgets(per_seed, meta), "",
+             f"Planner: {cfg.planner}.", "",
              "| method | score | 95 % CI of the mean (bootstrap over seeds) | return | success |",
              "| --- | --- | --- | --- | --- |"]
     for m, a in agg.items():
@@ -631,8 +634,9 @@ def plain_summary(dataset, per_seed: dict, meta: dict) -> str:
     key = "score_mean" if dataset.ref_scores is not None else "return_mean"
     if others:
         best = max(agg, key=lambda m: agg[m][key])
-        lines.append(f"- Against the baselines: the best in this table is {best} ({agg[best][key]:.1f}); LPT-EI "
-                     f"{agg['LPT-EI'][key]:.1f}, " + ", ".join(f"{m} {agg[m][key]:.1f}" for m in others) + ".")
+        lpt = "LPT-EI" if "LPT-EI" in agg else "LPT"
+        lines.append(f"- Against the baselines: the best in this table is {best} ({agg[best][key]:.1f}); {lpt} "
+                     f"{agg[lpt][key]:.1f}, " + ", ".join(f"{m} {agg[m][key]:.1f}" for m in others) + ".")
     lines.append("Details: results.md and results.json (every diagnostic); --verbose prints them explained.")
     return "\n".join(lines)
 

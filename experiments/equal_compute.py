@@ -110,8 +110,10 @@ def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, targe
         if step + 1 in at:
             cpu, since = clock(), clock.pause()
             starts = plan_starts(cfg, run.chains(), dataset.returns, loss=run.loss, dataset=dataset, targets=[target])
-            labels = [("LPT-EI", cfg.guidance_weight_ei)] + ([("LPT", cfg.guidance_weight)] if at[step + 1] == args.points
-                                                             else [])
+            # LPT-EI along the curve where its weight acts (LPTConfig.guidance_acts), else LPT; LPT too at the end
+            curve = ("LPT-EI", cfg.guidance_weight_ei) if cfg.guidance_acts else ("LPT", cfg.guidance_weight)
+            labels = [curve] + ([("LPT", cfg.guidance_weight)] if at[step + 1] == args.points and cfg.guidance_acts
+                                else [])
             for label, w in labels:
                 actor = make_actor(run.loss, cfg, target_return=target, guidance_weight=w, **starts)
                 record(label, at[step + 1], step + 1, cpu, evaluate(actor, make_env, **eval_kw))
@@ -186,15 +188,16 @@ def summarize(out: Path) -> str:
         lines.append(f"| {method} | {np.mean(s):.1f} [{lo:.1f}, {hi:.1f}] | "
                      + (f"{np.mean(succ):.0%}" if succ else "–")
                      + f" | {min(steps)}–{max(steps)} | {min(cpu):.0f}–{max(cpu):.0f} |")
-    if "LPT-EI" in at_budget:
+    lpt = "LPT-EI" if "LPT-EI" in at_budget else "LPT"  # LPT-EI where its weight acts (the run's planner)
+    if lpt in at_budget:
         lines += ["", "| paired, seed by seed | difference [95 % CI] | seeds > 0 |", "| --- | --- | --- |"]
         for method, by_seed in at_budget.items():
             if method.startswith("LPT"):
                 continue
-            common = [k for k in seeds if k in by_seed and k in at_budget["LPT-EI"]]
-            d = [at_budget["LPT-EI"][k]["score"] - by_seed[k]["score"] for k in common]
+            common = [k for k in seeds if k in by_seed and k in at_budget[lpt]]
+            d = [at_budget[lpt][k]["score"] - by_seed[k]["score"] for k in common]
             lo, hi = bootstrap(d)
-            lines.append(f"| LPT-EI − {method} | {np.mean(d):+.1f} [{lo:+.1f}, {hi:+.1f}] | "
+            lines.append(f"| {lpt} − {method} | {np.mean(d):+.1f} [{lo:+.1f}, {hi:+.1f}] | "
                          f"{sum(x > 0 for x in d)} of {len(d)} |")
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
@@ -217,7 +220,7 @@ def _plot(per_seed: dict, path: Path, title: str) -> None:
         err = [np.std([s for _, s in v]) / max(1, np.sqrt(len(v))) for _, v in sorted(points.items())]
         x, y = np.array([p[0] for p in pts]), np.array([p[1] for p in pts])
         ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=method)
-    budget = np.mean([max(r["cpu_s"] for r in rows if r["method"] == "LPT-EI") for rows in per_seed.values()])
+    budget = np.mean([max(r["cpu_s"] for r in rows if r["method"].startswith("LPT")) for rows in per_seed.values()])
     ax.axvline(budget, color="grey", ls=":", label="LPT's budget")
     ax.set_xlabel("training CPU seconds (one thread)")
     ax.set_ylabel("normalised score (mean ± s.e. over seeds)")

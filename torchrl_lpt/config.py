@@ -145,6 +145,28 @@ class LPTConfig:
         self.validate()
 
     @property
+    def guidance_acts(self) -> bool:
+        """Whether LPT-EI plans otherwise than LPT: the guidance weight ``w`` enters through the planning
+        Langevin steps only, so with ``plan_langevin_steps=0`` (the start is the plan) or equal weights the two
+        are one planner, and only LPT is reported."""
+        return self.plan_langevin_steps > 0 and self.guidance_weight_ei != self.guidance_weight
+
+    @property
+    def planner(self) -> str:
+        """The planner in words, for tables: where each plan starts and how it is refined."""
+        if self.plan_init == "posteriors":
+            start = (f"a posterior of one of the {self.plan_bank_k} training trajectories whose returns are nearest y"
+                     + (f", among the {self.plan_bank_start_k} of them that started nearest the episode"
+                        if self.plan_bank_start_k else "") + f" ({self.plan_bank} bank)")
+        else:
+            start = {"chain": "the best training trajectory's chain (the official code)",
+                     "noise": "noise (the paper's text)"}[self.plan_init]
+        refine = (f"then {self.plan_langevin_steps} Langevin steps of size {self.plan_step_size:g} on "
+                  f"p(z0) p(y | z)^w (w = {self.guidance_weight:g} LPT, {self.guidance_weight_ei:g} LPT-EI)"
+                  if self.plan_langevin_steps else "no Langevin steps: the start is the plan (LPT-EI would be LPT)")
+        return f"plans start from {start}; {refine}"
+
+    @property
     def latent_shape(self) -> tuple[int, int]:
         return (self.latent_tokens, self.hidden if self.latent_dim is None else self.latent_dim)
 

@@ -137,3 +137,14 @@ def test_architecture_mismatch_names_overrides_that_restore_the_checkpoint():
     restored = apply_overrides(cfg, suggested)
     assert all(getattr(restored, k) == getattr(saved, k) for k in MODEL_FIELDS)
     check_architecture(asdict(saved), restored)  # no longer refused
+
+
+def test_lpt_ei_is_its_own_planner_only_where_the_guidance_weight_can_act():
+    from torchrl_lpt.config import LPTConfig
+
+    assert LPTConfig().guidance_acts and "20 Langevin steps" in LPTConfig().planner
+    assert not LPTConfig(plan_langevin_steps=0).guidance_acts  # the start is the plan: w enters nowhere
+    assert not LPTConfig(guidance_weight_ei=1.0).guidance_acts
+    bank = LPTConfig(plan_init="posteriors", plan_bank_k=64, plan_bank_start_k=8, plan_langevin_steps=0).planner
+    assert "64 training trajectories" in bank and "8 of them that started nearest" in bank
+    assert "no Langevin steps" in bank

@@ -211,7 +211,12 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     assert set(result["per_seed"][0]["scores"]) >= {"LPT", "LPT-EI"}
     made.clear()
     with contextlib.redirect_stdout(io.StringIO()):
-        example.main(no_baselines(tiny_args(root, tmp_path / "run2", "plan_init=posteriors", "plan_bank=chains")))
+        result2 = example.main(no_baselines(tiny_args(root, tmp_path / "run2", "plan_init=posteriors", "plan_bank=chains",
+                                                      "plan_langevin_steps=0")))
+    # no planning Langevin step: w plays no part, so LPT-EI is not reported, and the table says which planner ran
+    assert set(result2["per_seed"][0]["scores"]) == {"LPT"}
+    assert "no Langevin steps: the start is the plan" in (tmp_path / "run2" / "results.md").read_text()
+    assert "Planner: plans start from the best training trajectory's chain" in (out / "results.md").read_text()
     chains = safe_load(tmp_path / "run2" / "seed0" / "checkpoint.pt")["chains"]
     valid = chains["z0_chain_valid"].bool()
     assert torch.equal(made[-1]["plan_bank"][0], chains["z0_chain"][valid])  # plan_bank=chains: the stored chains
