@@ -37,3 +37,24 @@ def test_ddp_benchmark_runs_one_and_two_processes():
 
     table = bench_ddp(["--steps", "2", "--rounds", "1"])
     assert [row[1] for row in table.rows] == ["1", "2"]
+
+
+@pytest.mark.slow  # four fresh interpreters and a git worktree: ~50 s
+def test_compare_times_the_tree_against_a_ref_and_prints_the_ratios(tmp_path, capsys):
+    """benchmarks/compare.py checks a ref out into a temporary worktree, runs both sides in fresh processes and
+    prints the ratio table (no timing assertions: the figures depend on the machine's load)."""
+    import subprocess
+
+    from benchmarks.compare import main as compare
+
+    root = Path(__file__).resolve().parents[2]
+    result = compare(["HEAD", "--smoke", "--rounds", "1", "--only", "train4,act1", "--out", str(tmp_path / "cmp")])
+    printed = capsys.readouterr().out
+    assert "Working tree vs HEAD" in printed and "HEAD / tree" in printed
+    figures = [row[0] for row in result["table"]]
+    assert {"train4", "act1"} == set(figures)
+    assert any("peak RSS" in row[1] for row in result["table"])
+    assert all(row[4].endswith("x") for row in result["table"])  # the ratio column
+    assert (tmp_path / "cmp.md").read_text().count("|") > 10
+    after = subprocess.run(["git", "worktree", "list"], cwd=root, capture_output=True, text=True).stdout
+    assert "lpt-compare-" not in after  # the temporary worktree is gone (others may add their own meanwhile)
