@@ -325,9 +325,17 @@ class LPTActor(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        modules = (self.prior, self.trajectory_generator, self.return_head)
-        with eval_mode(*modules):  # acting is inference: no dropout, whatever the loss left the modules in
+        # acting is inference: no dropout, whatever mode the loss left the modules in. Each step
+        # runs the generator only; the prior and the return head run when a plan is made
+        # (_plan_for); eval_mode leaves a module already in eval mode alone (no per-step walk of
+        # the 124 modules of the UNet prior, no train()/eval() of all of them)
+        with eval_mode(self.trajectory_generator):
             return self._act(tensordict)
+
+    def _plan_for(self, td: TensorDictBase, obs: torch.Tensor, idx: torch.Tensor, device):
+        """``plan()`` for the envs ``idx`` of the acting batch, with the prior and the return head in eval mode."""
+        with eval_mode(self.prior, self.return_head):
+            return self.plan(len(idx), self._targets(td, idx, device), device, **self._start_kw(obs, idx))
 
     def _act(self, tensordict: TensorDictBase) -> TensorDictBase:
         gen = self.generator
@@ -349,7 +357,7 @@ class LPTActor(TensorDictModuleBase):
             episode = state[EPISODE_KEY].reshape(N).clone()
         if is_init.any():
             idx = is_init.nonzero().squeeze(-1)
-            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device, **self._start_kw(obs, idx))
+            new_z0, new_z = self._plan_for(td, obs, idx, device)
             z0[idx], z[idx] = new_z0, new_z
             if zkv is not None:
                 zkv[idx] = self.kv_cache.latent_kv(new_z)
@@ -365,7 +373,7 @@ class LPTActor(TensorDictModuleBase):
                                  "tensordict was computed under the old plan; use the actor-held cache (default) "
                                  "or kv_cache=False")
             idx = replan.nonzero().squeeze(-1)
-            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device, **self._start_kw(obs, idx))
+            new_z0, new_z = self._plan_for(td, obs, idx, device)
             z0[idx], z[idx] = new_z0, new_z
             if zkv is not None:
                 zkv[idx] = self.kv_cache.latent_kv(new_z)

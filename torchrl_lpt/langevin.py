@@ -74,16 +74,36 @@ def frozen_parameters(*modules: torch.nn.Module) -> Iterator[None]:
             p.requires_grad_(True)
 
 
+def in_training(module: torch.nn.Module) -> bool:
+    """Whether ``module`` or any of its submodules is in train mode (a walk over ``_modules``, no ``.modules()``
+    generator: ~0.4 us per submodule, what the actor can afford at every step)."""
+    stack = [module]
+    pop, extend = stack.pop, stack.extend
+    while stack:
+        m = pop()
+        if m is None:  # a submodule slot registered as None
+            continue
+        if m.training:
+            return True
+        extend(m._modules.values())
+    return False
+
+
 @contextlib.contextmanager
 def eval_mode(*modules: torch.nn.Module) -> Iterator[None]:
-    """The modules in eval mode (no dropout) for the block, then each back in the mode it had."""
-    modes = [m.training for m in modules]
+    """The modules in eval mode (no dropout) for the block, then each back in the mode it had.
+
+    Only a module with some submodule in train mode is switched (``train()`` walks and sets every
+    submodule, ~10 us each: 2 ms per call for the hopper model); one all in eval already is left alone,
+    which is what switching it and back would give.
+    """
+    switched = [(m, m.training) for m in modules if in_training(m)]
     try:
-        for m in modules:
+        for m, _ in switched:
             m.eval()
         yield
     finally:
-        for m, mode in zip(modules, modes):
+        for m, mode in switched:
             m.train(mode)
 
 

@@ -52,6 +52,9 @@ class TrajectoryKVCache:
             torch.div(rel_k, 2, rounding_mode="floor") > torch.div(rel_q, 2, rounding_mode="floor") - windows
         )  # (n_layers, 2, C + 2)
         self._diagonal = (k == q)  # (2, C + 2): a query's own slot
+        # from step (C + 1) / 2 on every slot holds a token of the episode: the mask is the structure alone
+        self._steady_from = (C + 2) // 2
+        self._steady = None  # its additive form (n_layers, 2, C + 2), made on first use (dtype, device)
 
     def state_shape(self) -> tuple[int, ...]:
         """Per-env cache shape ``(n_layers, 2, C, hidden)``."""
@@ -103,10 +106,19 @@ class TrajectoryKVCache:
         # token before the episode (a_{-1}) may see itself, so that no row is empty
         if self._structure.device != t.device:
             self._structure, self._diagonal = self._structure.to(t.device), self._diagonal.to(t.device)
-        exists = torch.arange(C + 2, device=t.device) >= C + 1 - 2 * t  # (N, C + 2)
-        allowed = self._structure & (exists[:, None, None, :] | self._diagonal)  # (N, n_layers, 2, C + 2)
         # an additive mask: SDPA converts a boolean one at every call (and then copies strided keys)
-        masks = torch.zeros(allowed.shape, dtype=cache.dtype, device=t.device).masked_fill_(~allowed, float("-inf"))
+        if not t.is_cuda and bool((t >= self._steady_from).all()):  # (a host sync: CPU only)
+            # past the episode's first steps: one mask for every env, made once (5 fewer ops a step)
+            steady = self._steady
+            if steady is None or steady.dtype != cache.dtype or steady.device != t.device:
+                steady = torch.zeros(self._structure.shape, dtype=cache.dtype, device=t.device)
+                self._steady = steady = steady.masked_fill_(~self._structure, float("-inf"))
+            masks = steady.expand(N, *steady.shape)  # (N, n_layers, 2, C + 2), a view
+        else:
+            exists = torch.arange(C + 2, device=t.device) >= C + 1 - 2 * t  # (N, C + 2)
+            allowed = self._structure & (exists[:, None, None, :] | self._diagonal)  # (N, n_layers, 2, C + 2)
+            masks = torch.zeros(allowed.shape, dtype=cache.dtype, device=t.device).masked_fill_(~allowed,
+                                                                                                  float("-inf"))
         # one buffer holds every layer's keys/values of the C cached + 2 new tokens; the new
         # cache is its last C slots (a view: one copy per step in all)
         kv = cache.new_empty(cache.shape[:3] + (C + 2,) + cache.shape[4:])  # (N, n_layers, 2, C + 2, h)

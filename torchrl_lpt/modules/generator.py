@@ -35,6 +35,12 @@ __all__ = ["TrajectoryGenerator", "make_trajectory_generator"]
 ATTENTION_BACKENDS = ("auto", "blocked", "flex")
 
 
+def _dropout(drop: nn.Dropout, x: torch.Tensor) -> torch.Tensor:
+    """``drop(x)``, without the module call where it is the identity (eval mode): a KV-cache acting step
+    would otherwise spend ~7 module calls (~10 us each) on it."""
+    return drop(x) if drop.training else x
+
+
 class _SelfAttention(nn.Module):
     """Windowed causal self-attention in three steps, :meth:`project` (tokens -> heads), :meth:`attend`
     (heads -> heads) and :meth:`out` (heads -> tokens): ``forward`` runs them in a row over a sequence,
@@ -76,7 +82,7 @@ class _SelfAttention(nn.Module):
     def out(self, y: torch.Tensor) -> torch.Tensor:
         """``(B, nh, L, hd) -> (B, L, h)``: heads merged, output projection, dropout."""
         B, nh, L, hd = y.shape
-        return self.drop(self.proj(y.transpose(1, 2).reshape(B, L, nh * hd)))
+        return _dropout(self.drop, self.proj(y.transpose(1, 2).reshape(B, L, nh * hd)))
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, state_only: bool = False) -> torch.Tensor:
         """``(B, L, h) -> (B, L, h)`` (``(B, ceil(L / 2), h)`` with ``state_only``): the three steps in a row."""
@@ -111,7 +117,7 @@ class _CrossAttention(nn.Module):
         kv = self.latent_kv(z) if kv is None else kv
         k, v = (t.view(B, -1, nh, hd).transpose(1, 2) for t in kv.unbind(1))  # (B, nh, n_z, hd)
         y = F.scaled_dot_product_attention(q, k, v)  # (B, nh, L, hd)
-        return self.drop(self.proj(y.transpose(1, 2).reshape(B, L, h)))
+        return _dropout(self.drop, self.proj(y.transpose(1, 2).reshape(B, L, h)))
 
 
 class _Block(nn.Module):
@@ -307,7 +313,7 @@ class TrajectoryGenerator(nn.Module):
             a = a * keep
         a = a + t_emb
         x = torch.stack([s, a], dim=2).reshape(B, 2 * T, -1)  # (B, 2T, h)
-        return self.drop(self.ln_in(x))
+        return _dropout(self.drop, self.ln_in(x))
 
     def embed_z(self, z: torch.Tensor) -> torch.Tensor:
         """``[B, n_z, d_z] -> [B, n_z, hidden]`` latent tokens for cross-attention."""
