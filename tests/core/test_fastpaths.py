@@ -405,3 +405,60 @@ def test_bf16_autocast_runs_through_the_blocked_kernel():
         with torch.autocast("cpu", dtype=torch.bfloat16):
             low = g(obs, act, z)
     torch.testing.assert_close(low.float(), ref, rtol=0.05, atol=0.05)
+
+
+def test_bool_mask_dropout_equals_torch_dropout_bit_for_bit():
+    """The CPU training dropout keeps a bool mask for the backward; values, gradients and the RNG stream are
+    those of ``F.dropout``, and in eval mode it is the identity without the module call."""
+    from torchrl_lpt.modules.generator import _dropout
+
+    drop = torch.nn.Dropout(0.1).train()
+    x = torch.randn(4, 30, 16, requires_grad=True)
+    g = torch.randn(4, 30, 16)
+    torch.manual_seed(3)
+    a = F.dropout(x, 0.1, training=True)
+    (ga,) = torch.autograd.grad(a, x, g)
+    after_a = torch.rand(3)
+    torch.manual_seed(3)
+    b = _dropout(drop, x)
+    (gb,) = torch.autograd.grad(b, x, g)
+    assert torch.equal(a, b) and torch.equal(ga, gb) and torch.equal(torch.rand(3), after_a)
+    # a whole generator trained one step: the same loss and gradients with F.dropout's own module
+    gen = TrajectoryGenerator(3, 2, latent_shape=(2, 4), context_length=6, hidden=16, n_layers=2, dropout=0.3).train()
+    obs, act, z = torch.randn(2, 9, 3), torch.randn(2, 9, 2), torch.randn(2, 2, 4)
+    torch.manual_seed(5)
+    lp = gen.log_prob(obs, act, z).sum()
+    grads = torch.autograd.grad(lp, list(gen.parameters()))
+    import torchrl_lpt.modules.generator as generator_module
+    plain = generator_module._MaskDropout.apply
+    try:
+        generator_module._MaskDropout.apply = lambda t, p: F.dropout(t, p, training=True)
+        torch.manual_seed(5)
+        lp_ref = gen.log_prob(obs, act, z).sum()
+        grads_ref = torch.autograd.grad(lp_ref, list(gen.parameters()))
+    finally:
+        generator_module._MaskDropout.apply = plain
+    assert torch.equal(lp, lp_ref) and all(torch.equal(u, v) for u, v in zip(grads, grads_ref))
+    drop.eval()
+    assert _dropout(drop, x) is x
+
+
+def test_eval_mode_switches_only_modules_in_train_mode():
+    """The actor's per-step eval_mode: a module all in eval mode is not touched (no train()/eval() walk); one
+    with a submodule in train mode is put in eval mode for the block and back in its own mode after."""
+    from torchrl_lpt.langevin import eval_mode, in_training
+
+    calls = []
+
+    class Probe(torch.nn.Module):
+        def train(self, mode=True):
+            calls.append(mode)
+            return super().train(mode)
+
+    quiet, mixed = Probe().eval(), torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Dropout(0.5)).eval()
+    mixed[1].train()
+    calls.clear()
+    assert not in_training(quiet) and in_training(mixed)
+    with eval_mode(quiet, mixed):
+        assert not in_training(mixed)
+    assert calls == [] and not mixed.training  # restored to the top module's mode, as before

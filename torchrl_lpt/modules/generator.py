@@ -35,10 +35,34 @@ __all__ = ["TrajectoryGenerator", "make_trajectory_generator"]
 ATTENTION_BACKENDS = ("auto", "blocked", "flex")
 
 
+class _MaskDropout(torch.autograd.Function):
+    """``F.dropout(x, p, training=True)`` on the CPU, bit for bit (the same ``bernoulli_`` draw, the same
+    values in the forward and the backward), keeping a bool mask for the backward where ATen's CPU dropout
+    keeps its float one: 1 byte per element instead of 4 (at batch 16, T = 1000, 70 MB less of a
+    training step's autograd graph)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, p: float) -> torch.Tensor:
+        noise = torch.empty_like(x).bernoulli_(1 - p)
+        ctx.p = p
+        ctx.save_for_backward(noise.bool())
+        return x * noise.div_(1 - p)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (keep,) = ctx.saved_tensors
+        return grad * keep.to(grad.dtype).div_(1 - ctx.p), None
+
+
 def _dropout(drop: nn.Dropout, x: torch.Tensor) -> torch.Tensor:
-    """``drop(x)``, without the module call where it is the identity (eval mode): a KV-cache acting step
-    would otherwise spend ~7 module calls (~10 us each) on it."""
-    return drop(x) if drop.training else x
+    """``drop(x)``: without the module call where it is the identity (eval mode: a KV-cache acting step
+    would otherwise spend ~7 module calls, ~10 us each, on it), and with a bool mask for the backward
+    on the CPU (:class:`_MaskDropout`; CUDA's fused dropout keeps one already)."""
+    if not drop.training:
+        return x
+    if x.is_cuda or drop.inplace or not 0 < drop.p < 1 or not torch.is_grad_enabled() or not x.requires_grad:
+        return drop(x)
+    return _MaskDropout.apply(x, drop.p)
 
 
 class _SelfAttention(nn.Module):
@@ -173,7 +197,8 @@ class _Block(nn.Module):
     def condition(self, x: torch.Tensor, z: torch.Tensor | None, latent_kv: torch.Tensor | None = None) -> torch.Tensor:
         """Cross-attention to the latent tokens ``z`` ``(B, n_z, h)`` (or their ``latent_kv``), then the MLP."""
         x = x + self.cross(self.ln2(x), z, latent_kv)
-        return x + self.mlp(self.ln3(x))
+        fc1, relu, fc2, drop = self.mlp
+        return x + _dropout(drop, fc2(relu(fc1(self.ln3(x)))))
 
     def forward(self, x: torch.Tensor, z: torch.Tensor, token_valid: torch.Tensor | None = None,
                 state_only: bool = False) -> torch.Tensor:
