@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import json
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -95,6 +96,8 @@ def main(argv=None) -> dict:
     cfg = TINY if a.smoke else HOPPER
     jobs = {f: j for f, j in figures(a.smoke).items() if f in only}
     info0, t0 = machine_info(a.threads), time.time()
+    # a `kill` (SIGTERM) ends the run through the `finally` below, which removes the temporary worktrees
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit("compare.py: terminated"))
     raw: dict = {}  # (side, figure) -> [result per round]
     with tempfile.TemporaryDirectory(prefix="lpt-compare-") as tmp:
         trees = {}

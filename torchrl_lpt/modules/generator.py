@@ -133,11 +133,18 @@ class _CrossAttention(nn.Module):
         B, n_z, h = z.shape
         return self.kv(z).view(B, n_z, 2, h).transpose(1, 2)
 
-    def forward(self, x: torch.Tensor, z: torch.Tensor | None = None, kv: torch.Tensor | None = None) -> torch.Tensor:
-        """``x`` ``(B, L, h)`` attends to the latent tokens ``z``, or to their precomputed ``kv`` ``(B, 2, n_z, h)``."""
+    def query(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B, L, h) -> (B, nh, L, hd)``: the queries of the (normalised) tokens ``x``."""
+        B, L, h = x.shape
+        return self.q(x).view(B, L, self.n_heads, h // self.n_heads).transpose(1, 2)
+
+    def forward(self, x: torch.Tensor, z: torch.Tensor | None = None, kv: torch.Tensor | None = None,
+                q: torch.Tensor | None = None) -> torch.Tensor:
+        """``x`` ``(B, L, h)`` attends to the latent tokens ``z``, or to their precomputed ``kv`` ``(B, 2, n_z, h)``;
+        ``q``: the precomputed :meth:`query` of ``x`` (``x`` is then not read but for its shape)."""
         B, L, h = x.shape
         nh, hd = self.n_heads, h // self.n_heads
-        q = self.q(x).view(B, L, nh, hd).transpose(1, 2)  # (B, nh, L, hd)
+        q = self.query(x) if q is None else q  # (B, nh, L, hd)
         kv = self.latent_kv(z) if kv is None else kv
         k, v = (t.view(B, -1, nh, hd).transpose(1, 2) for t in kv.unbind(1))  # (B, nh, n_z, hd)
         y = F.scaled_dot_product_attention(q, k, v)  # (B, nh, L, hd)
@@ -194,9 +201,14 @@ class _Block(nn.Module):
         x = x + self.attn.out(self.attn.attend(q, keys, values, mask[:, None]))
         return self.condition(x, None, latent_kv)
 
-    def condition(self, x: torch.Tensor, z: torch.Tensor | None, latent_kv: torch.Tensor | None = None) -> torch.Tensor:
-        """Cross-attention to the latent tokens ``z`` ``(B, n_z, h)`` (or their ``latent_kv``), then the MLP."""
-        x = x + self.cross(self.ln2(x), z, latent_kv)
+    def condition(self, x: torch.Tensor, z: torch.Tensor | None, latent_kv: torch.Tensor | None = None,
+                  query: torch.Tensor | None = None) -> torch.Tensor:
+        """Cross-attention to the latent tokens ``z`` ``(B, n_z, h)`` (or their ``latent_kv``), then the MLP.
+
+        ``query``: ``cross.query(ln2(x))``, precomputed (``x`` does not depend on ``z`` in the first layer: see
+        :meth:`TrajectoryGenerator.log_prob_fn`).
+        """
+        x = x + self.cross(x if query is not None else self.ln2(x), z, latent_kv, query)
         fc1, relu, fc2, drop = self.mlp
         return x + _dropout(drop, fc2(relu(fc1(self.ln3(x)))))
 
@@ -387,39 +399,44 @@ class TrajectoryGenerator(nn.Module):
         token_valid = None if valid is None else valid.repeat_interleave(2, dim=1)  # (B, 2T)
         return self.action_output(self._trunk(x, self.embed_z(z), token_valid))
 
-    def _trunk(self, x, zt, token_valid=None, first_attended: bool = False) -> torch.Tensor:
+    def _trunk(self, x, zt, token_valid=None, first_attended: bool = False,
+               first_query: torch.Tensor | None = None) -> torch.Tensor:
         """Run the blocks; returns the last layer's output at the state tokens ``(B, T, h)``.
 
         The last block evaluates only the state tokens (actions are read there; its action
         tokens only serve as keys). ``first_attended``: ``x`` is already
-        ``blocks[0].self_attend(...)`` (see :meth:`log_prob_fn`).
+        ``blocks[0].self_attend(...)``, and ``first_query`` (optional) the first block's
+        cross-attention queries of it (see :meth:`log_prob_fn`).
         """
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
             if not (i == 0 and first_attended):
                 x = block.self_attend(x, token_valid, state_only=i == last)
-            x = block.condition(x, zt)
+            x = block.condition(x, zt, query=first_query if i == 0 else None)
         return x
 
     def log_prob_fn(self, observation, action, mask=None, action_mask=None):
         """``z -> log_prob(observation, action, z, mask, action_mask)`` ``[B]`` for a fixed trajectory.
 
         For the Langevin posterior, which evaluates the same trajectory at several ``z``.
-        What does not depend on ``z`` -- the token embeddings and the first layer's
-        self-attention -- is computed once here, when that is exact: the module is not
-        training (no dropout to redraw) and no parameter would need a gradient through it.
+        What does not depend on ``z`` -- the token embeddings, the first layer's
+        self-attention and its cross-attention queries -- is computed once here, when that is
+        exact: the module is not training (no dropout to redraw) and no parameter would need a
+        gradient through it.
         """
         self.validate_inputs(observation, action)
         cache = not self.training and not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
-        prefix = None
+        prefix = query = None
         if cache:
             x = self.embed_tokens(observation, action)
-            prefix = self.blocks[0].self_attend(x, state_only=len(self.blocks) == 1)
+            first = self.blocks[0]
+            prefix = first.self_attend(x, state_only=len(self.blocks) == 1)
+            query = first.cross.query(first.ln2(prefix))  # (B, nh, L, hd)
 
         def log_prob(z: torch.Tensor) -> torch.Tensor:
             if prefix is None:
                 return self.log_prob(observation, action, z, mask, action_mask)
-            pred = self.action_output(self._trunk(prefix, self.embed_z(z), first_attended=True))
+            pred = self.action_output(self._trunk(prefix, self.embed_z(z), first_attended=True, first_query=query))
             return self.step_log_prob(pred, action, mask, action_mask).sum(-1)
 
         return log_prob
