@@ -384,7 +384,8 @@ class LPTActor(TensorDictModuleBase):
         if self.kv_cache is not None:
             # a reset env's stale cache needs no clearing: its step counter (now 0) masks it
             prev_action = past_act[:, -1] if self.window else torch.zeros(N, gen.action_dim, device=device)
-            pred, new_kv = self.kv_cache.step(obs, prev_action, step.reshape(N), kv, zkv)
+            # the actor-held cache is only ever passed back as returned: it may be advanced in place
+            pred, new_kv = self.kv_cache.step(obs, prev_action, step.reshape(N), kv, zkv, reuse=not in_td_cache)
         # envs whose cache row the actor does not hold at this step (another episode, or a step
         # acted already: the same tensordict given twice)
         stray = None if episode is None else (episode != held) | (held_step != step.reshape(N))

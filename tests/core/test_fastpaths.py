@@ -462,3 +462,29 @@ def test_eval_mode_switches_only_modules_in_train_mode():
     with eval_mode(quiet, mixed):
         assert not in_training(mixed)
     assert calls == [] and not mixed.training  # restored to the top module's mode, as before
+
+
+def test_kv_cache_reuse_advances_in_place_and_equals_a_copy_per_step():
+    """step(..., reuse=True) writes the new tokens after the cache it returned last (one copy every RING_STEPS
+    steps): the same predictions and caches as the copy per step, over more than one buffer, and a cache
+    returned earlier keeps its values (passing it back takes the copy)."""
+    from torchrl_lpt.modules.cache import RING_STEPS
+
+    g = _gen(None, K=6, n_layers=2)
+    ring, plain = TrajectoryKVCache(g), TrajectoryKVCache(g)
+    N, steps = 3, 2 * RING_STEPS + 5
+    obs, act = torch.randn(steps, N, 3, dtype=torch.float64), torch.randn(steps, N, 2, dtype=torch.float64)
+    zkv = ring.latent_kv(torch.randn(N, 2, 4, dtype=torch.float64))
+    a = b = torch.zeros(N, *ring.state_shape(), dtype=torch.float64)
+    kept = None
+    with torch.no_grad():
+        for t in range(steps):
+            step = torch.full((N,), t)
+            pa, a = ring.step(obs[t], act[t - 1], step, a, zkv, reuse=True)
+            pb, b = plain.step(obs[t], act[t - 1], step, b, zkv)
+            assert torch.equal(pa, pb) and torch.equal(a, b)
+            if t == 10:
+                kept, kept_value = a, a.clone()
+        assert torch.equal(kept, kept_value)
+        again, _ = ring.step(obs[11], act[10], torch.full((N,), 11), kept, zkv, reuse=True)  # an old cache
+        assert torch.equal(kept, kept_value) and torch.equal(a, b)

@@ -27,7 +27,9 @@ import torch
 
 from .generator import TrajectoryGenerator
 
-__all__ = ["TrajectoryKVCache"]
+__all__ = ["TrajectoryKVCache", "RING_STEPS"]
+
+RING_STEPS = 64  # steps of spare slots in a reused cache's buffer: one copy of the cache every 64 steps
 
 
 class TrajectoryKVCache:
@@ -55,6 +57,7 @@ class TrajectoryKVCache:
         # from step (C + 1) / 2 on every slot holds a token of the episode: the mask is the structure alone
         self._steady_from = (C + 2) // 2
         self._steady = None  # its additive form (n_layers, 2, C + 2), made on first use (dtype, device)
+        self._ring = None  # (buffer, offset) of the last cache returned with reuse=True
 
     def state_shape(self) -> tuple[int, ...]:
         """Per-env cache shape ``(n_layers, 2, C, hidden)``."""
@@ -81,6 +84,8 @@ class TrajectoryKVCache:
         step: torch.Tensor,
         cache: torch.Tensor,
         latent_kv: torch.Tensor,
+        *,
+        reuse: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Predict ``a_t`` for ``N`` envs and advance their caches.
 
@@ -91,9 +96,18 @@ class TrajectoryKVCache:
             cache: ``[N, *state_shape()]`` from the previous step (anything finite at ``t = 0``).
             latent_kv: ``[N, *latent_shape()]``, :meth:`latent_kv` of the plan ``z = U_alpha(z0)``.
 
+        Keyword Args:
+            reuse: the caller passes back the cache this object returned last (and keeps no other
+                one it returned): the new tokens are then written after it, into the same buffer,
+                which holds :data:`RING_STEPS` steps of spare slots, instead of copying the cache into
+                a new buffer every step (3 MB a step for 16 envs of the hopper model; once every
+                ``RING_STEPS`` steps then). An earlier cache of the same buffer stays valid; passing
+                one back with ``reuse=True`` is detected and takes the copy. ``LPTActor`` uses it for
+                the cache it holds itself.
+
         Returns:
             ``(prediction [N, action_dim], new cache [N, *state_shape()])`` (the cache is a
-            strided view into a slightly larger buffer).
+            strided view into a larger buffer).
         """
         g = self.generator
         N, C = observation.shape[0], self.length
@@ -119,12 +133,28 @@ class TrajectoryKVCache:
             allowed = self._structure & (exists[:, None, None, :] | self._diagonal)  # (N, n_layers, 2, C + 2)
             masks = torch.zeros(allowed.shape, dtype=cache.dtype, device=t.device).masked_fill_(~allowed,
                                                                                                   float("-inf"))
-        # one buffer holds every layer's keys/values of the C cached + 2 new tokens; the new
-        # cache is its last C slots (a view: one copy per step in all)
-        kv = cache.new_empty(cache.shape[:3] + (C + 2,) + cache.shape[4:])  # (N, n_layers, 2, C + 2, h)
-        kv[:, :, :, :C] = cache
+        kv = self._window(cache, reuse)  # (N, n_layers, 2, C + 2, h)
         last = len(g.blocks) - 1
         for layer, block in enumerate(g.blocks):
             # the last layer evaluates s_t only: a_{t-1} only had to leave its keys
             x = block.step(x, kv[:, layer], masks[:, layer], latent_kv[:, layer], last_only=layer == last)
         return g.action_output(x[:, 0]), kv[:, :, :, 2:]
+
+    def _window(self, cache: torch.Tensor, reuse: bool) -> torch.Tensor:
+        """The ``C + 2`` slots of this step, ``(N, n_layers, 2, C + 2, h)``: the ``C`` cached ones, then room for
+        the two new tokens. The new cache is its last ``C`` slots (a view)."""
+        C = self.length
+        ring = self._ring if reuse else None
+        if ring is not None:
+            buffer, offset = ring
+            # the cache returned last, and room after it: write on in place
+            if (offset + C + 2 <= buffer.shape[3] and cache.shape == buffer.shape[:3] + (C,) + buffer.shape[4:]
+                    and cache.stride() == buffer.stride() and cache.data_ptr() == buffer[:, :, :, offset].data_ptr()):
+                self._ring = (buffer, offset + 2)
+                return buffer[:, :, :, offset:offset + C + 2]
+        spare = 2 * RING_STEPS if reuse else 0
+        buffer = cache.new_empty(cache.shape[:3] + (C + 2 + spare,) + cache.shape[4:])
+        buffer[:, :, :, :C] = cache
+        self._ring = (buffer, 2) if reuse else None
+        return buffer[:, :, :, :C + 2]
+
