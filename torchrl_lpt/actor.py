@@ -413,8 +413,9 @@ class LPTActor(TensorDictModuleBase):
             zkv = torch.zeros(N, *self.kv_cache.latent_shape(), device=device)
             none = torch.full((N,), -1, dtype=torch.int64, device=device)
             return kv, zkv, none, none.clone()
-        kv, zkv, held, held_step = rows
-        return kv, zkv.clone(), held.clone(), held_step.clone()
+        # not copied: only the actor holds these rows, and what it writes into them (new plans' latent
+        # keys/values, new episode ids) is what it stores back at the end of the call
+        return rows
 
     def _window_action(self, obs, past_obs, past_act, step, z) -> torch.Tensor:
         """The prediction from the window of the last ``K`` steps, left-padded at the episode start: ``[N, act]``."""
