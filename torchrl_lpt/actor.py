@@ -329,9 +329,17 @@ class LPTActor(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        modules = (self.prior, self.trajectory_generator, self.return_head)
-        with eval_mode(*modules):  # acting is inference: no dropout, whatever the loss left the modules in
+        # acting is inference: no dropout, whatever mode the loss left the modules in. Each step
+        # runs the generator only; the prior and the return head run when a plan is made
+        # (_plan_for); eval_mode leaves a module already in eval mode alone (no per-step walk of
+        # the 124 modules of the UNet prior, no train()/eval() of all of them)
+        with eval_mode(self.trajectory_generator):
             return self._act(tensordict)
+
+    def _plan_for(self, td: TensorDictBase, obs: torch.Tensor, idx: torch.Tensor, device):
+        """``plan()`` for the envs ``idx`` of the acting batch, with the prior and the return head in eval mode."""
+        with eval_mode(self.prior, self.return_head):
+            return self.plan(len(idx), self._targets(td, idx, device), device, **self._start_kw(obs, idx))
 
     def _act(self, tensordict: TensorDictBase) -> TensorDictBase:
         gen = self.generator
@@ -353,7 +361,7 @@ class LPTActor(TensorDictModuleBase):
             episode = state[EPISODE_KEY].reshape(N).clone()
         if is_init.any():
             idx = is_init.nonzero().squeeze(-1)
-            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device, **self._start_kw(obs, idx))
+            new_z0, new_z = self._plan_for(td, obs, idx, device)
             z0[idx], z[idx] = new_z0, new_z
             if zkv is not None:
                 zkv[idx] = self.kv_cache.latent_kv(new_z)
@@ -369,7 +377,7 @@ class LPTActor(TensorDictModuleBase):
                                  "tensordict was computed under the old plan; use the actor-held cache (default) "
                                  "or kv_cache=False")
             idx = replan.nonzero().squeeze(-1)
-            new_z0, new_z = self.plan(len(idx), self._targets(td, idx, device), device, **self._start_kw(obs, idx))
+            new_z0, new_z = self._plan_for(td, obs, idx, device)
             z0[idx], z[idx] = new_z0, new_z
             if zkv is not None:
                 zkv[idx] = self.kv_cache.latent_kv(new_z)
@@ -380,7 +388,8 @@ class LPTActor(TensorDictModuleBase):
         if self.kv_cache is not None:
             # a reset env's stale cache needs no clearing: its step counter (now 0) masks it
             prev_action = past_act[:, -1] if self.window else torch.zeros(N, gen.action_dim, device=device)
-            pred, new_kv = self.kv_cache.step(obs, prev_action, step.reshape(N), kv, zkv)
+            # the actor-held cache is only ever passed back as returned: it may be advanced in place
+            pred, new_kv = self.kv_cache.step(obs, prev_action, step.reshape(N), kv, zkv, reuse=not in_td_cache)
         # envs whose cache row the actor does not hold at this step (another episode, or a step
         # acted already: the same tensordict given twice)
         stray = None if episode is None else (episode != held) | (held_step != step.reshape(N))
@@ -408,8 +417,9 @@ class LPTActor(TensorDictModuleBase):
             zkv = torch.zeros(N, *self.kv_cache.latent_shape(), device=device)
             none = torch.full((N,), -1, dtype=torch.int64, device=device)
             return kv, zkv, none, none.clone()
-        kv, zkv, held, held_step = rows
-        return kv, zkv.clone(), held.clone(), held_step.clone()
+        # not copied: only the actor holds these rows, and what it writes into them (new plans' latent
+        # keys/values, new episode ids) is what it stores back at the end of the call
+        return rows
 
     def _window_action(self, obs, past_obs, past_act, step, z) -> torch.Tensor:
         """The prediction from the window of the last ``K`` steps, left-padded at the episode start: ``[N, act]``."""

@@ -405,3 +405,86 @@ def test_bf16_autocast_runs_through_the_blocked_kernel():
         with torch.autocast("cpu", dtype=torch.bfloat16):
             low = g(obs, act, z)
     torch.testing.assert_close(low.float(), ref, rtol=0.05, atol=0.05)
+
+
+def test_bool_mask_dropout_equals_torch_dropout_bit_for_bit():
+    """The CPU training dropout keeps a bool mask for the backward; values, gradients and the RNG stream are
+    those of ``F.dropout``, and in eval mode it is the identity without the module call."""
+    from torchrl_lpt.modules.generator import _dropout
+
+    drop = torch.nn.Dropout(0.1).train()
+    x = torch.randn(4, 30, 16, requires_grad=True)
+    g = torch.randn(4, 30, 16)
+    torch.manual_seed(3)
+    a = F.dropout(x, 0.1, training=True)
+    (ga,) = torch.autograd.grad(a, x, g)
+    after_a = torch.rand(3)
+    torch.manual_seed(3)
+    b = _dropout(drop, x)
+    (gb,) = torch.autograd.grad(b, x, g)
+    assert torch.equal(a, b) and torch.equal(ga, gb) and torch.equal(torch.rand(3), after_a)
+    # a whole generator trained one step: the same loss and gradients with F.dropout's own module
+    gen = TrajectoryGenerator(3, 2, latent_shape=(2, 4), context_length=6, hidden=16, n_layers=2, dropout=0.3).train()
+    obs, act, z = torch.randn(2, 9, 3), torch.randn(2, 9, 2), torch.randn(2, 2, 4)
+    torch.manual_seed(5)
+    lp = gen.log_prob(obs, act, z).sum()
+    grads = torch.autograd.grad(lp, list(gen.parameters()))
+    import torchrl_lpt.modules.generator as generator_module
+    plain = generator_module._MaskDropout.apply
+    try:
+        generator_module._MaskDropout.apply = lambda t, p: F.dropout(t, p, training=True)
+        torch.manual_seed(5)
+        lp_ref = gen.log_prob(obs, act, z).sum()
+        grads_ref = torch.autograd.grad(lp_ref, list(gen.parameters()))
+    finally:
+        generator_module._MaskDropout.apply = plain
+    assert torch.equal(lp, lp_ref) and all(torch.equal(u, v) for u, v in zip(grads, grads_ref))
+    drop.eval()
+    assert _dropout(drop, x) is x
+
+
+def test_eval_mode_switches_only_modules_in_train_mode():
+    """The actor's per-step eval_mode: a module all in eval mode is not touched (no train()/eval() walk); one
+    with a submodule in train mode is put in eval mode for the block and back in its own mode after."""
+    from torchrl_lpt.langevin import eval_mode, in_training
+
+    calls = []
+
+    class Probe(torch.nn.Module):
+        def train(self, mode=True):
+            calls.append(mode)
+            return super().train(mode)
+
+    quiet, mixed = Probe().eval(), torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Dropout(0.5)).eval()
+    mixed[1].train()
+    calls.clear()
+    assert not in_training(quiet) and in_training(mixed)
+    with eval_mode(quiet, mixed):
+        assert not in_training(mixed)
+    assert calls == [] and not mixed.training  # restored to the top module's mode, as before
+
+
+def test_kv_cache_reuse_advances_in_place_and_equals_a_copy_per_step():
+    """step(..., reuse=True) writes the new tokens after the cache it returned last (one copy every RING_STEPS
+    steps): the same predictions and caches as the copy per step, over more than one buffer, and a cache
+    returned earlier keeps its values (passing it back takes the copy)."""
+    from torchrl_lpt.modules.cache import RING_STEPS
+
+    g = _gen(None, K=6, n_layers=2)
+    ring, plain = TrajectoryKVCache(g), TrajectoryKVCache(g)
+    N, steps = 3, 2 * RING_STEPS + 5
+    obs, act = torch.randn(steps, N, 3, dtype=torch.float64), torch.randn(steps, N, 2, dtype=torch.float64)
+    zkv = ring.latent_kv(torch.randn(N, 2, 4, dtype=torch.float64))
+    a = b = torch.zeros(N, *ring.state_shape(), dtype=torch.float64)
+    kept = None
+    with torch.no_grad():
+        for t in range(steps):
+            step = torch.full((N,), t)
+            pa, a = ring.step(obs[t], act[t - 1], step, a, zkv, reuse=True)
+            pb, b = plain.step(obs[t], act[t - 1], step, b, zkv)
+            assert torch.equal(pa, pb) and torch.equal(a, b)
+            if t == 10:
+                kept, kept_value = a, a.clone()
+        assert torch.equal(kept, kept_value)
+        again, _ = ring.step(obs[11], act[10], torch.full((N,), 11), kept, zkv, reuse=True)  # an old cache
+        assert torch.equal(kept, kept_value) and torch.equal(a, b)
