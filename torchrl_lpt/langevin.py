@@ -231,7 +231,7 @@ def nearest_return_starts(bank: torch.Tensor, bank_returns: torch.Tensor, y: tor
     With a bank of posterior ``z0``'s of training trajectories (e.g. their persistent chains,
     :func:`~torchrl_lpt.factory.chain_bank`), a draw is a Monte-Carlo sample of
     ``p(z0 | y) = E_{tau ~ p(tau | y)}[p(z0 | tau, y)]`` from the data: it lies where the generator was
-    trained, which the Langevin chain on ``p(z0) p(y | z)^w`` need not reach (docs/example.md).
+    trained, which the Langevin chain on ``p(z0) p(y | z)^w`` need not reach (docs/model.md, "Plans that start from the posteriors near the target").
 
     ``start_k >= 1`` conditions the draw on where the episode starts as well: among those ``k``, the draw is
     among the ``start_k`` whose trajectory's first observation ``bank_obs`` ``[M, obs_dim]`` is nearest (Euclidean)
