@@ -203,13 +203,15 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     gen = loss.action_likelihood
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=5, desc="plan diagnostics: posteriors", disable=not progress, leave=False)
+    bar = tqdm(total=4 + n_chains, desc="plan diagnostics: posteriors", disable=not progress, leave=False)
 
     def stage(name):
         bar.update()
         bar.set_description(f"plan diagnostics: {name}")
 
-    z0_post, e_start, e_end = posterior_chains(loss, batch, n_chains=n_chains, n_steps=posterior_steps, generator=g)
+    # the longest stage: the bar moves after each of its chains (no step of a run silent for long)
+    z0_post, e_start, e_end = posterior_chains(loss, batch, n_chains=n_chains, n_steps=posterior_steps, generator=g,
+                                               on_chain=bar.update)
     z_post = _z(loss, z0_post[0])
     z_prior = _z(loss, torch.randn(z0_post[0].shape, generator=g))
     lp_own = action_log_prob_per_step(loss, batch, z_post)
@@ -221,7 +223,7 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     t = torch.arange(mask.shape[1])
     first = mask & (t < (mask.sum(-1, keepdim=True) // 2).clamp_min(1))  # >= 1 step: no empty mask row
     first_half = batch.clone(False).set(loss.tensor_keys.mask, first)
-    stage("first-half posteriors")
+    bar.set_description("plan diagnostics: first-half posteriors")
     z0_first, _, _ = posterior_chains(loss, first_half, n_chains=1, n_steps=posterior_steps, generator=g)
     second = mask & ~first
     gain_future = (action_log_prob_per_step(loss, batch, _z(loss, z0_first[0]), second)

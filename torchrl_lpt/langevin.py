@@ -335,12 +335,14 @@ def crop_batch(batch: TensorDictBase, mask_key="mask", step_keys=None) -> Tensor
 
 
 def posterior_chains(loss, batch: TensorDictBase, *, n_chains: int = 2, n_steps: int = 30,
-                     step_size: float | None = None, generator: torch.Generator | None = None):
+                     step_size: float | None = None, generator: torch.Generator | None = None,
+                     on_chain: Callable[[], None] | None = None):
     """``n_chains`` independent Langevin chains on ``p(z0 | tau, y)`` from noise.
 
     Returns ``(z0 [n_chains, B, *latent_shape], energy_start [B], energy_end [B])``; the
     energies (``-log p(z0 | tau, y)`` up to a constant) are averaged over chains. The
     modules run in eval mode with frozen parameters, as in :meth:`LPTLoss.sample_posterior`.
+    ``on_chain()``, when given, runs after each chain (a progress bar's update).
     """
     B = batch.batch_size[0]
     step_size = loss.langevin_step_size if step_size is None else step_size
@@ -355,4 +357,6 @@ def posterior_chains(loss, batch: TensorDictBase, *, n_chains: int = 2, n_steps:
             z0s.append(res.z0)
             e0 = e0 - res.log_prob_init / n_chains
             e1 = e1 - res.log_prob_final / n_chains
+            if on_chain is not None:
+                on_chain()
     return torch.stack(z0s), e0, e1
