@@ -49,7 +49,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from .langevin import crop_batch, infer_plan, nearest_return_starts, posterior_chains  # noqa: F401 (re-exported)
+from .langevin import crop_batch, infer_plan, nearest_return_starts, posterior_chains
 
 __all__ = ["PlanDiagnostics", "plan_diagnostics", "diagnose_dataset", "diagnose_run", "posterior_chains",
            "action_log_prob_per_step", "crop_batch", "unstable_guidance", "explain", "plan_use_sentence", "main"]

@@ -7,9 +7,8 @@
   persistent chains written back into the replay buffer, a periodic evaluation
   callback, atomic checkpoints and ``resume``.
 
-The parts it trains come from :mod:`torchrl_lpt.factory` (``build_loss``, ``make_optimizer``,
-``make_actor``, ...), its checkpoints go through :mod:`torchrl_lpt.checkpoint`; both are re-exported
-here, where they used to live.
+The parts it trains come from :mod:`torchrl_lpt.factory` (``build_loss``, ``make_optimizer``, ...), its
+checkpoints go through :mod:`torchrl_lpt.checkpoint`.
 
 Data-parallel (``torchrun --nproc_per_node N``): :func:`train` shards the trajectories over
 the ranks and all-reduces the gradients (:mod:`torchrl_lpt.distributed`); the checkpoint
@@ -32,13 +31,11 @@ import torch
 from torch import nn
 
 from .chains import chain_columns, set_chain_columns
-from .checkpoint import (atomic_save, check_architecture, check_spec, load_checkpoint, read_checkpoint,  # noqa: F401
-                         save_checkpoint)
+from .checkpoint import check_architecture, check_spec, read_checkpoint, save_checkpoint
 from .config import LPTConfig
 from .distributed import STEP_METRICS
 from .distributed import setup as setup_distributed
-from .factory import (best_chain, build_loss, dataset_spec, make_actor, make_optimizer,  # noqa: F401
-                      make_scheduler, resolve_target)
+from .factory import build_loss, dataset_spec, make_optimizer, make_scheduler
 from .objectives import LPTLoss
 
 __all__ = [
@@ -47,19 +44,6 @@ __all__ = [
     "TrainingRun",
     "raise_on_sigterm",
     "train",
-    # re-exported from torchrl_lpt.factory and torchrl_lpt.checkpoint (their old home)
-    "dataset_spec",
-    "build_loss",
-    "make_optimizer",
-    "make_scheduler",
-    "make_actor",
-    "best_chain",
-    "resolve_target",
-    "atomic_save",
-    "save_checkpoint",
-    "load_checkpoint",
-    "read_checkpoint",
-    "check_spec",
 ]
 
 

@@ -159,7 +159,7 @@ def test_guidance_that_moves_the_plans_away_from_the_target_is_named():
 
 def test_plans_from_a_bank_of_posteriors_are_the_posteriors_near_the_target():
     """plan_bank (plan_init='posteriors'): a plan for y is a posterior of a trajectory whose return is near y."""
-    from torchrl_lpt.diagnostics import posterior_chains
+    from torchrl_lpt.langevin import posterior_chains
 
     torch.manual_seed(0)
     loss = trained(make_loss(latent_init="default"))
@@ -226,7 +226,7 @@ def start_mode_dataset(n=64, T=8):
 
 
 def test_plans_drawn_near_the_start_reach_the_behaviour_the_return_does_not_tell():
-    from torchrl_lpt.diagnostics import posterior_chains
+    from torchrl_lpt.langevin import posterior_chains
 
     torch.manual_seed(0)
     loss = make_loss(latent_init="default")

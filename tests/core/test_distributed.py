@@ -16,7 +16,9 @@ from tensordict import TensorDict
 from torchrl_lpt import LPTLoss
 from torchrl_lpt.distributed import DataParallel
 from torchrl_lpt.serialization import safe_load
-from torchrl_lpt.train import build_loss, dataset_spec, read_checkpoint, train
+from torchrl_lpt.checkpoint import read_checkpoint
+from torchrl_lpt.factory import build_loss, dataset_spec
+from torchrl_lpt.train import train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _ddp_worker as worker  # noqa: E402

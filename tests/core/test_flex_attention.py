@@ -85,7 +85,7 @@ def test_the_config_picks_the_kernel():
     from test_train import CFG, toy
 
     from torchrl_lpt.config import apply_overrides
-    from torchrl_lpt.train import build_loss, dataset_spec
+    from torchrl_lpt.factory import build_loss, dataset_spec
 
     spec = dataset_spec(toy())
     for name in ("auto", "blocked", "flex"):

@@ -13,7 +13,8 @@ import torch
 
 from torchrl_lpt.presets import get_preset
 from torchrl_lpt.data import Episode, TrajectoryDataset
-from torchrl_lpt.train import load_checkpoint, read_checkpoint, train
+from torchrl_lpt.checkpoint import load_checkpoint, read_checkpoint
+from torchrl_lpt.train import train
 
 ROOT = Path(__file__).resolve().parents[2]
 CFG = get_preset("maze2d-umaze", hidden=16, n_heads=2, latent_dim=8, batch_size=2, langevin_steps=2, prior="mlp")
