@@ -89,8 +89,9 @@ def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, targe
     from torchrl_lpt.factory import make_actor, plan_starts
     from torchrl_lpt.train import TrainingRun
 
+    # the example's evaluation: a SerialEnv of --n-envs (its default; ParallelEnv workers would compete for the cores)
     eval_kw = dict(episodes=args.eval_episodes, n_envs=args.n_envs, ref_scores=dataset.ref_scores,
-                   max_steps=cfg.max_episode_steps or 1000, seed=seed)
+                   max_steps=cfg.max_episode_steps or 1000, seed=seed, parallel=False)
     rows = []
 
     def record(method, point, step, cpu, res):
