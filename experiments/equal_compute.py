@@ -162,6 +162,12 @@ def bootstrap(x, n=10_000, seed=0):
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
+def _interval(x, fmt=".1f") -> str:
+    """The 95 % bootstrap interval of the mean, or "(one seed: no interval)"."""
+    lo, hi = bootstrap(x)
+    return "(one seed: no interval)" if lo != lo else f"[{lo:{fmt}}, {hi:{fmt}}]"
+
+
 def summarize(out: Path) -> str:
     per_seed = {int(f.parent.name[4:]): json.loads(f.read_text()) for f in sorted(out.glob("seed*/curves.json"))}
     if not per_seed:
@@ -183,10 +189,9 @@ def summarize(out: Path) -> str:
     for method, by_seed in at_budget.items():
         s = [by_seed[k]["score"] for k in seeds if k in by_seed]
         succ = [by_seed[k]["success"] for k in seeds if k in by_seed and by_seed[k]["success"] is not None]
-        lo, hi = bootstrap(s)
         steps = [by_seed[k]["step"] for k in seeds if k in by_seed]
         cpu = [by_seed[k]["cpu_s"] for k in seeds if k in by_seed]
-        lines.append(f"| {method} | {np.mean(s):.1f} [{lo:.1f}, {hi:.1f}] | "
+        lines.append(f"| {method} | {np.mean(s):.1f} {_interval(s)} | "
                      + (f"{np.mean(succ):.0%}" if succ else "–")
                      + f" | {min(steps)}–{max(steps)} | {min(cpu):.0f}–{max(cpu):.0f} |")
     lpt = "LPT-EI" if "LPT-EI" in at_budget else "LPT"  # LPT-EI where its weight acts (the run's planner)
@@ -197,13 +202,12 @@ def summarize(out: Path) -> str:
                 continue
             common = [k for k in seeds if k in by_seed and k in at_budget[lpt]]
             d = [at_budget[lpt][k]["score"] - by_seed[k]["score"] for k in common]
-            lo, hi = bootstrap(d)
-            lines.append(f"| {lpt} − {method} | {np.mean(d):+.1f} [{lo:+.1f}, {hi:+.1f}] | "
+            lines.append(f"| {lpt} − {method} | {np.mean(d):+.1f} {_interval(d, '+.1f')} | "
                          f"{sum(x > 0 for x in d)} of {len(d)} |")
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
-    _plot(per_seed, out / "curves.png", f"{info['dataset']}: score against training CPU time "
-                                          f"(seeds {seeds[0]}-{seeds[-1]})")
+    which = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}-{seeds[-1]}"
+    _plot(per_seed, out / "curves.png", f"{info['dataset']}: score against training CPU time ({which})")
     return text
 
 
