@@ -42,8 +42,9 @@ from torchrl_lpt.config import apply_overrides
 from torchrl_lpt.data import TrajectoryDataset
 from torchrl_lpt.envs.connect_four import ConnectFourEnv
 from torchrl_lpt.envs.connect_four.policies import OptimalPolicy, SpecialisedPolicy, play_games
-from torchrl_lpt.factory import best_chain, make_actor
+from torchrl_lpt.factory import make_actor
 from torchrl_lpt.generators import connect_four as c4_data
+from torchrl_lpt.planning import PlanStart
 from torchrl_lpt.presets import get_preset
 from torchrl_lpt.train import train
 
@@ -135,11 +136,13 @@ def run_seed(seed, args, dataset, cfg, dt_cfg, target, out: Path) -> dict:
     result = train(dataset, cfg, seed=seed, checkpoint=out / f"seed{seed}" / "checkpoint.pt",
                    progress=not args.quiet)
     train_time = time.perf_counter() - t0
-    init = best_chain(result.chains(), dataset.returns)
     n_boards = min(args.n_envs, args.games)
     players = {}
     for y in [target] + [y for y in args.sweep_targets if y != target]:  # one model, planned for each target
-        actor = make_actor(result.loss, cfg, target_return=y, init_chain=init)
+        # cfg.plan_init's start: the best training trajectory's chain (the preset's), or posteriors near y
+        start = PlanStart.from_config(cfg, result.chains(), dataset.returns, loss=result.loss, dataset=dataset,
+                                      targets=[y])
+        actor = make_actor(result.loss, cfg, target_return=y, plan_start=start)
         players["LPT" if y == target else f"LPT (y={y:+g})"] = (actor, policy_env(actor, n_boards))
     dt_time = None
     if not args.no_dt:

@@ -208,7 +208,7 @@ def check_inputs(args) -> None:
     local Minari id), the preset, the overrides and the planning target make a config, the target is
     within reach when the data's return statistics are on disk already, and the run folder is free
     (or --resume / --force says what to do with the run in it). Nothing is read but metadata, nothing written."""
-    from torchrl_lpt.factory import resolve_target
+    from torchrl_lpt.planning import resolve_target
 
     env_spec, refs = dataset_env_spec(args)
     cfg, _ = make_config(args, args.dataset, env_spec)
@@ -414,7 +414,8 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
     from torchrl_lpt.checkpoint import atomic_save
     from torchrl_lpt.diagnostics import diagnose_dataset, diagnose_run, explain, plan_use_sentence, unstable_guidance
     from torchrl_lpt.eval import evaluate
-    from torchrl_lpt.factory import make_actor, plan_starts
+    from torchrl_lpt.factory import make_actor
+    from torchrl_lpt.planning import PlanStart
     from torchrl_lpt.train import TrainingRun
 
     seed_dir = out / f"seed{seed}"
@@ -425,14 +426,12 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
 
     def periodic_eval(step, loss, chains):
         # cfg.plan_init's start: the best chain, or the posteriors of the trajectories near the target
-        starts = plan_starts(cfg, chains, dataset.returns, loss=loss, dataset=dataset, targets=[target])
-        actor = make_actor(loss, cfg, target_return=target, **starts)
+        start = PlanStart.from_config(cfg, chains, dataset.returns, loss=loss, dataset=dataset, targets=[target])
+        actor = make_actor(loss, cfg, target_return=target, plan_start=start)
         metrics = evaluate(actor, make_env, seed=10_000 + seed, **eval_kw).summary()
         # the plan diagnostics as training goes (logged as diag/*): is the posterior collapsing?
-        d = diagnose_dataset(loss, dataset, heldout=heldout, target_return=target, plan_init=starts["init_chain"],
-                             plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k, n_traj=32, n_top=8,
-                             plan_bank_start_k=cfg.plan_bank_start_k,
-                             plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)
+        d = diagnose_dataset(loss, dataset, heldout=heldout, target_return=target, plan_start=start, n_traj=32,
+                             n_top=8, plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)
         return metrics | {f"diag/{k}": v for k, v in d.to_dict().items() if k != "n_traj"}
 
     # Algorithm 1. TrainingRun builds the model, optimizer and replay buffer (with a chain per trajectory),
@@ -455,12 +454,13 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         return None
     where = "held-out" if heldout is not None else "training"
     print(f"seed {seed}: plan diagnostics on {where} trajectories (a minute or so on a CPU) ...", flush=True)
-    starts = plan_starts(cfg, result.chains(), dataset.returns, loss=result.loss, dataset=dataset, targets=[target])
+    start = PlanStart.from_config(cfg, result.chains(), dataset.returns, loss=result.loss, dataset=dataset,
+                                  targets=[target])
     # does the plan carry information? (posterior collapse check, torchrl_lpt.diagnostics; the CLI
     # `python -m torchrl_lpt.diagnostics CHECKPOINT` recomputes these very figures from the checkpoint)
     # (one set of posterior chains, one plan per guidance weight: LPT's and LPT-EI's)
     diagnostics = dict(zip(("LPT", "LPT-EI"), diagnose_run(result.loss, cfg, dataset, target_return=target,
-                                                           starts=starts, heldout=heldout, seed=seed,
+                                                           plan_start=start, heldout=heldout, seed=seed,
                                                            progress=True)))
     print(f"seed {seed}, {where} trajectories: {plan_use_sentence(diagnostics['LPT'])}")
     if args.verbose:
@@ -473,7 +473,7 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
     # LPT-EI only where its weight can act: w enters through the planning Langevin steps (LPTConfig.guidance_acts)
     planners = (("LPT", cfg.guidance_weight), ("LPT-EI", cfg.guidance_weight_ei))[:2 if cfg.guidance_acts else 1]
     for label, w in planners:
-        actor = make_actor(result.loss, cfg, target_return=target, guidance_weight=w, **starts)
+        actor = make_actor(result.loss, cfg, target_return=target, guidance_weight=w, plan_start=start)
         res = evaluate(actor, make_env, seed=seed, keep_rollouts=True, progress=True, **eval_kw)
         scores[label], rollouts[label] = res, res.rollouts
         print(f"seed {seed} {label} (w={w}): {res.score_label} {res.score:.1f}, return {res.returns.mean():.1f}"
@@ -682,7 +682,7 @@ def main(argv=None) -> dict | None:
     import torch
 
     from torchrl_lpt.distributed import setup as setup_distributed
-    from torchrl_lpt.factory import resolve_target
+    from torchrl_lpt.planning import resolve_target
 
     torch.set_num_threads(args.threads)
     out = Path(args.out)

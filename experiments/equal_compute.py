@@ -86,7 +86,8 @@ def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, targe
     import torch
 
     from torchrl_lpt.eval import evaluate
-    from torchrl_lpt.factory import make_actor, plan_starts
+    from torchrl_lpt.factory import make_actor
+    from torchrl_lpt.planning import PlanStart
     from torchrl_lpt.train import TrainingRun
 
     # the example's evaluation: a SerialEnv of --n-envs (its default; ParallelEnv workers would compete for the cores)
@@ -110,13 +111,14 @@ def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, targe
         run.write_back_chains(sample, out)
         if step + 1 in at:
             cpu, since = clock(), clock.pause()
-            starts = plan_starts(cfg, run.chains(), dataset.returns, loss=run.loss, dataset=dataset, targets=[target])
+            start = PlanStart.from_config(cfg, run.chains(), dataset.returns, loss=run.loss, dataset=dataset,
+                                          targets=[target])
             # LPT-EI along the curve where its weight acts (LPTConfig.guidance_acts), else LPT; LPT too at the end
             curve = ("LPT-EI", cfg.guidance_weight_ei) if cfg.guidance_acts else ("LPT", cfg.guidance_weight)
             labels = [curve] + ([("LPT", cfg.guidance_weight)] if at[step + 1] == args.points and cfg.guidance_acts
                                 else [])
             for label, w in labels:
-                actor = make_actor(run.loss, cfg, target_return=target, guidance_weight=w, **starts)
+                actor = make_actor(run.loss, cfg, target_return=target, guidance_weight=w, plan_start=start)
                 record(label, at[step + 1], step + 1, cpu, evaluate(actor, make_env, **eval_kw))
             run.loss.train()
             clock.resume(since)
@@ -242,8 +244,9 @@ def main(argv=None) -> None:
     import torch
 
     import lpt_d4rl as ex
-    from torchrl_lpt.factory import dataset_spec, resolve_target, return_scale
+    from torchrl_lpt.factory import dataset_spec, return_scale
     from torchrl_lpt.langevin import check_plan_target
+    from torchrl_lpt.planning import resolve_target
 
     ex_argv = ["--dataset", args.dataset, "--dataset-steps", str(args.dataset_steps), "--steps", str(args.steps),
                "--no-plots", *sum((["--baseline", b] for b in args.baseline), []), *args.overrides]

@@ -30,9 +30,10 @@ from torchrl_lpt.data import TrajectoryDataset  # noqa: E402
 from torchrl_lpt.diagnostics import plan_diagnostics  # noqa: E402
 from torchrl_lpt.envs.pointmaze import make_pointmaze_torchrl_env  # noqa: E402
 from torchrl_lpt.eval import evaluate  # noqa: E402
-from torchrl_lpt.factory import best_chain, make_actor  # noqa: E402
+from torchrl_lpt.factory import make_actor  # noqa: E402
 from torchrl_lpt.generators import get_generator  # noqa: E402
 from torchrl_lpt.presets import get_preset  # noqa: E402
+from torchrl_lpt.planning import PlanStart, best_chain  # noqa: E402
 from torchrl_lpt.train import train  # noqa: E402
 
 # The sweep's variants were measured at the umaze preset's one layer (experiments/LOG.md, "Diagnostics before and after"), before the
@@ -92,16 +93,16 @@ def main(argv=None):
                     resume=args.resume, checkpoint_every=250, progress=True)
         train_s = time.perf_counter() - t0
         loss, chains = res.loss, res.chains()
-        init = best_chain(chains, train_ds.returns)
-        diag = plan_diagnostics(loss, heldout, top=top, target_return=target, plan_init=init,
+        start = PlanStart(chain=best_chain(chains, train_ds.returns))  # the best chain (noise before any)
+        diag = plan_diagnostics(loss, heldout, top=top, target_return=target, plan_start=start,
                                 plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size)
-        diag_ei = plan_diagnostics(loss, heldout, top=top, target_return=target, plan_init=init,
+        diag_ei = plan_diagnostics(loss, heldout, top=top, target_return=target, plan_start=start,
                                    guidance_weight=cfg.guidance_weight_ei,
                                    plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size)
         print(f"{name}: {diag.format()}")
         scores = {}
         for label, w in (("LPT", cfg.guidance_weight), ("LPT-EI", cfg.guidance_weight_ei)):
-            actor = make_actor(loss, cfg, target_return=target, guidance_weight=w, init_chain=init)
+            actor = make_actor(loss, cfg, target_return=target, guidance_weight=w, plan_start=start)
             r = evaluate(actor, make_env, episodes=args.episodes, n_envs=args.episodes, seed=args.seed,
                          ref_scores=train_ds.ref_scores, max_steps=cfg.max_episode_steps, parallel=False)
             scores[label] = {"score": r.score, "success": float(r.success.mean()), "returns": r.returns.tolist()}

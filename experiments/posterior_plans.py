@@ -38,8 +38,8 @@ from torchrl_lpt.actor import LPTActor  # noqa: E402
 from torchrl_lpt.checkpoint import load_checkpoint  # noqa: E402
 from torchrl_lpt.data import TrajectoryDataset  # noqa: E402
 from torchrl_lpt.eval import evaluate  # noqa: E402
-from torchrl_lpt.factory import (  # noqa: E402
-    chain_bank, nearest_return_rows, posterior_bank, resolve_target, training_split)
+from torchrl_lpt.factory import training_split  # noqa: E402
+from torchrl_lpt.planning import PlanBank, nearest_return_rows, resolve_target  # noqa: E402
 
 
 def main(argv=None):
@@ -80,7 +80,7 @@ def main(argv=None):
             targets.append((t, resolve_target(t, cfg, {"return_max": float(train.returns.max())}, train.ref_scores)))
         except ValueError as e:
             p.error(f"--targets {t}: {e}")
-    stored = chain_bank(state["chains"], train.returns)
+    stored = PlanBank.from_chains(state["chains"], train.returns)
     if args.bank == "chains" and stored is None:
         p.error("--bank chains: the checkpoint stores no training chain")
     make_env, _ = example_env_factory()(train, state["spec"]["source"], args.root)
@@ -90,18 +90,18 @@ def main(argv=None):
     rows = []
     for t, y in targets:
         if args.bank == "fresh":
-            bank, returns, *first = posterior_bank(loss, train, y, args.k, starts=args.near_start is not None)
+            bank = PlanBank.infer(loss, train, y, args.k, starts=args.near_start is not None)
         else:
-            nearest = nearest_return_rows(stored[1], [y], args.k)
-            bank, returns = stored[0][nearest], stored[1][nearest]
-        # the product's actor: each plan starts from one of the bank's k rows nearest y (here: all of them)
-        kw = dict(target_return=y, plan_init="posteriors", plan_bank=(bank, returns), plan_bank_k=args.k,
-                  langevin_steps=args.plan_steps, langevin_step_size=cfg.plan_step_size)
-        if args.near_start is not None:  # the product's start-conditioned draw: the bank's first observations
-            kw.update(plan_bank=(bank, returns, *first), plan_bank_start_k=args.near_start)
-        actor = LPTActor(loss.prior, loss.trajectory_generator, loss.return_head, **kw).eval()
+            bank = stored.rows(nearest_return_rows(stored.returns, [y], args.k))
+        returns = bank.returns
+        # the product's actor: each plan starts from one of the bank's k rows nearest y (here: all of them); with
+        # --near-start, the product's start-conditioned draw (the bank keeps its trajectories' first observations)
+        actor = LPTActor(loss.prior, loss.trajectory_generator, loss.return_head, target_return=y,
+                         plan_init="posteriors", plan_bank=bank, plan_bank_k=args.k,
+                         plan_bank_start_k=args.near_start or 0, langevin_steps=args.plan_steps,
+                         langevin_step_size=cfg.plan_step_size).eval()
         with torch.no_grad():  # r(U(z)) of the whole bank (drawing from it here would shift the episodes' draws)
-            pred = float(loss.predict_return(actor.latent(actor.bank_z0)).mean())
+            pred = float(loss.predict_return(actor.latent(bank.z0)).mean())
         torch.manual_seed(0)  # the draws and the Langevin noise
         r = evaluate(actor, make_env, episodes=args.episodes, n_envs=args.episodes, seed=0,
                      ref_scores=train.ref_scores, max_steps=cfg.max_episode_steps, parallel=False)

@@ -27,7 +27,8 @@ from torchrl_lpt.baselines.dt import load_dt
 from torchrl_lpt.checkpoint import load_checkpoint
 from torchrl_lpt.data import TrajectoryDataset
 from torchrl_lpt.eval import evaluate
-from torchrl_lpt.factory import make_actor, plan_starts, resolve_target, training_split
+from torchrl_lpt.factory import make_actor, training_split
+from torchrl_lpt.planning import PlanStart, check_bank_options, resolve_target
 
 
 def example_env_factory():
@@ -97,10 +98,11 @@ def main(argv=None):
                                                      else args.plan_bank_start_k))
     except ValueError as e:
         p.error(str(e))
-    if cfg.plan_init != "posteriors" and dt is None and (args.plan_bank_k is not None
-                                                         or args.plan_bank_start_k is not None):
-        p.error(f"--plan-bank-k and --plan-bank-start-k choose among posteriors: they need --plan-init posteriors "
-                f"(the run plans from {cfg.plan_init!r})")
+    if dt is None:
+        try:
+            check_bank_options(cfg.plan_init, k=args.plan_bank_k, start_k=args.plan_bank_start_k)
+        except ValueError as e:
+            p.error(str(e))
     full = TrajectoryDataset.from_minari(state["spec"]["source"], root=args.root)
     train, _ = training_split(full, int(state["spec"]["n_traj"]), repr(state["spec"]["source"]))
     post_norm = float(state["chains"]["z0_chain"][state["chains"]["z0_chain_valid"]].flatten(1).norm(dim=1).mean())
@@ -132,11 +134,13 @@ def main(argv=None):
                 actor, pred, z0_norm = dt.policy(y), None, None
             else:
                 # the run's planner (cfg.plan_init): the best chain, or the posteriors near this target
-                starts = plan_starts(cfg, state["chains"], train.returns, loss=loss, dataset=train, targets=[y])
-                actor = make_actor(loss, cfg, target_return=y, guidance_weight=w, **starts)
+                start = PlanStart.from_config(cfg, state["chains"], train.returns, loss=loss, dataset=train,
+                                              targets=[y])
+                actor = make_actor(loss, cfg, target_return=y, guidance_weight=w, plan_start=start)
                 torch.manual_seed(0)
                 # near-start draws need a start: the bank's own trajectories' (the episodes' come from the env)
-                first = None if actor.bank_obs is None else actor.bank_obs[torch.randint(len(actor.bank_obs), (64,))]
+                bank_obs = None if start.bank is None else start.bank.first_obs
+                first = None if bank_obs is None else bank_obs[torch.randint(len(bank_obs), (64,))]
                 z0, z = actor.plan(64, observation=first)
                 with torch.no_grad():
                     pred = float(loss.predict_return(z).mean())  # r(U(z)), data units

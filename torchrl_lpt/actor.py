@@ -11,9 +11,10 @@ from tensordict.utils import NestedKey
 from torchrl.data import Unbounded
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS, eval_mode, infer_plan, nearest_return_starts
+from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS, eval_mode, infer_plan
 from .modules.cache import TrajectoryKVCache
 from .modules.wiring import latent_key, single_in_key
+from .planning import PlanBank, PlanStart, check_target, draw_starts
 from .rolling import RollingWindow, discrete_action, with_newest, window_timesteps
 
 __all__ = ["LPTActor"]
@@ -87,26 +88,19 @@ class LPTActor(TensorDictModuleBase):
         guidance_weight: ``w`` (1 = LPT, > 1 = LPT-EI).
         langevin_steps, langevin_step_size, langevin_noise: the planning sampler's ``N``, ``s``
             (defaults: 20 steps of 0.045, the official code's; see :mod:`torchrl_lpt.langevin`).
-        plan_init: None (default): the start it is given, as :class:`~torchrl_lpt.config.LPTConfig` (whose default
-            is ``"chain"``) -- ``"chain"`` with ``init_chain``, ``"posteriors"`` with ``plan_bank``,
-            else ``"noise"``. ``"noise"`` (the paper), ``"chain"`` (start from ``init_chain``,
-            e.g. the stored chain of the best training trajectory, as the official code does) or
-            ``"posteriors"`` (start each plan from a posterior of a training trajectory whose return
-            is near the target: ``plan_bank``; see :func:`~torchrl_lpt.langevin.nearest_return_starts`).
-            With ``langevin_steps=0`` the start is the plan.
-        init_chain: ``[*latent_shape]`` starting point for ``plan_init="chain"``.
-        plan_bank: ``(z0 [M, *latent_shape], returns [M])`` for ``plan_init="posteriors"``:
-            :func:`~torchrl_lpt.factory.posterior_bank` (fresh posteriors of the training trajectories
-            near the targets) or :func:`~torchrl_lpt.factory.chain_bank` (their stored chains); with
-            ``plan_bank_start_k``, ``(z0, returns, first_obs [M, obs_dim])``, each trajectory's first
-            observation (``posterior_bank(..., starts=True)``).
-        plan_bank_k: each plan starts from one of the ``plan_bank_k`` bank rows whose returns are
-            nearest its target, drawn at random (default 16).
-        plan_bank_start_k: 0 (default): the draw knows the return only. ``N >= 1``: among those
-            ``plan_bank_k``, the draw is among the ``N`` whose first observation is nearest the
-            observation the env plans from (the episode's first; the current one on a replan), in
-            the generator's normalised units: ``p(z0 | y, s_0)`` rather than ``p(z0 | y)``, an option
-            beyond the paper (docs/model.md).
+        plan_init, init_chain, plan_bank, plan_bank_k, plan_bank_start_k: where each plan's chain starts, as
+            :class:`~torchrl_lpt.planning.PlanStart` (``init``, ``chain``, ``bank``, ``k``, ``start_k``) reads
+            them: ``"noise"`` (the paper), ``"chain"`` (every plan from ``init_chain`` ``[*latent_shape]``, e.g.
+            the best training trajectory's stored chain, as the official code does) or ``"posteriors"`` (each
+            plan from a row of ``plan_bank``, a :class:`~torchrl_lpt.planning.PlanBank`, drawn among the
+            ``plan_bank_k`` (default 16) whose returns are nearest its target; with ``plan_bank_start_k = N >=
+            1``, among the ``N`` of those whose first observation is nearest the observation the env plans from
+            -- the episode's first, the current one on a replan -- in the generator's normalised units:
+            :func:`~torchrl_lpt.planning.draw_starts`). ``plan_init=None`` (default): ``"chain"`` with
+            ``init_chain``, ``"posteriors"`` with ``plan_bank``, else ``"noise"``. With ``langevin_steps=0``
+            the start is the plan.
+        plan_start: the same as one :class:`~torchrl_lpt.planning.PlanStart` (e.g.
+            ``PlanStart.from_config(cfg, ...)``), instead of the five above.
         sample: True: sample actions (Gaussian with the generator's ``action_std`` /
             categorical); False: the mean / argmax; None (default): follow the exploration type.
         kv_cache: act incrementally from a per-env key/value cache (see above). Default True.
@@ -129,9 +123,10 @@ class LPTActor(TensorDictModuleBase):
         langevin_noise: bool = True,
         plan_init: str | None = None,
         init_chain: torch.Tensor | None = None,
-        plan_bank: tuple | None = None,
-        plan_bank_k: int = 16,
+        plan_bank: PlanBank | None = None,
+        plan_bank_k: int | None = None,
         plan_bank_start_k: int = 0,
+        plan_start: PlanStart | None = None,
         sample: bool | None = None,
         observation_key: NestedKey = "observation",
         action_key: NestedKey = "action",
@@ -154,26 +149,12 @@ class LPTActor(TensorDictModuleBase):
         self._latent_key = latent_key(prior, trajectory_generator, "trajectory_generator")
         gen = self.generator
         self.latent_shape = tuple(gen.latent_shape)
-        if plan_init is None:
-            plan_init = "chain" if init_chain is not None else "posteriors" if plan_bank is not None else "noise"
-        if plan_init not in ("noise", "chain", "posteriors"):
-            raise ValueError(f"plan_init must be 'noise', 'chain' or 'posteriors', got {plan_init!r}")
-        self.register_buffer("bank_z0", None)
-        self.register_buffer("bank_returns", None)
-        self.register_buffer("bank_obs", None)
-        self.plan_bank_k, self.plan_bank_start_k = None, 0
-        if plan_init == "posteriors":
-            self._set_bank(plan_bank, plan_bank_k, plan_bank_start_k)
-        elif plan_bank is not None or plan_bank_start_k:
-            raise ValueError(f"plan_bank and plan_bank_start_k are used with plan_init='posteriors' only, "
-                             f"got plan_init={plan_init!r}")
-        if plan_init == "chain":
-            if init_chain is None or tuple(init_chain.shape) != self.latent_shape:
-                raise ValueError(f"plan_init='chain' needs init_chain of shape {self.latent_shape}, got "
-                                 f"{None if init_chain is None else tuple(init_chain.shape)}")
-            self.register_buffer("init_chain", init_chain.detach().clone().float())
-        else:
-            self.init_chain = None
+        if plan_start is None:
+            plan_start = PlanStart(plan_init, init_chain, plan_bank, plan_bank_k, plan_bank_start_k)
+        elif any(v is not None for v in (plan_init, init_chain, plan_bank, plan_bank_k)) or plan_bank_start_k:
+            raise ValueError("LPTActor: give plan_start or plan_init / init_chain / plan_bank / plan_bank_k / "
+                             "plan_bank_start_k, not both")
+        self.plan_start = plan_start.fits(self.latent_shape, gen.obs_dim)  # where plans start: draw_starts
         self.set_target_return(target_return)
         self.guidance_weight = guidance_weight
         self.langevin_steps, self.langevin_step_size, self.langevin_noise = langevin_steps, langevin_step_size, langevin_noise
@@ -213,36 +194,6 @@ class LPTActor(TensorDictModuleBase):
         self.in_keys = [self.observation_key, self.is_init_key, *self.state_keys]
         self.out_keys = [self.action_key, *[("next", s) for s in self.state_keys]]
 
-    def _set_bank(self, plan_bank, k: int, start_k: int) -> None:
-        if plan_bank is None or len(plan_bank) not in (2, 3):
-            raise ValueError("plan_init='posteriors' needs plan_bank=(z0 [M, *latent_shape], returns [M]) or (z0, "
-                             "returns, first_obs [M, obs_dim]), e.g. torchrl_lpt.factory.posterior_bank(loss, dataset, "
-                             "[y]) or chain_bank(chains, dataset.returns)")
-        if isinstance(start_k, bool) or not isinstance(start_k, int) or start_k < 0:
-            raise ValueError(f"plan_bank_start_k must be an int >= 0 (0: the draw knows the return only), got {start_k!r}")
-        z0, returns = (torch.as_tensor(t) for t in plan_bank[:2])
-        if z0.ndim != 1 + len(self.latent_shape) or tuple(z0.shape[1:]) != self.latent_shape or len(z0) == 0:
-            raise ValueError(f"plan_bank's z0 must be [M >= 1, *{self.latent_shape}], got {tuple(z0.shape)}")
-        if tuple(returns.shape) != (len(z0),) or not torch.isfinite(returns.float()).all():
-            raise ValueError(f"plan_bank's returns must be [{len(z0)}] finite numbers (one per z0), "
-                             f"got shape {tuple(returns.shape)}")
-        if not torch.isfinite(z0.float()).all():
-            raise ValueError("plan_bank's z0 holds non-finite values")
-        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-            raise ValueError(f"plan_bank_k must be an int >= 1, got {k!r}")
-        self.register_buffer("bank_z0", z0.detach().float().clone())
-        self.register_buffer("bank_returns", returns.detach().float().clone())
-        self.plan_bank_k, self.plan_bank_start_k = k, start_k
-        if start_k:
-            obs_dim = self.generator.obs_dim
-            first = None if len(plan_bank) < 3 else torch.as_tensor(plan_bank[2])
-            if first is None or tuple(first.shape) != (len(z0), obs_dim) or not torch.isfinite(first.float()).all():
-                raise ValueError(f"plan_bank_start_k={start_k} draws near the episode's start: plan_bank must be (z0, "
-                                 f"returns, first_obs) with first_obs [{len(z0)}, {obs_dim}] finite (each bank "
-                                 f"trajectory's first observation, posterior_bank(..., starts=True)), got "
-                                 f"{'none' if first is None else tuple(first.shape)}")
-            self.register_buffer("bank_obs", first.detach().float().clone())
-
     @property
     def generator(self):
         """The :class:`~torchrl_lpt.modules.TrajectoryGenerator` the actor steps."""
@@ -250,10 +201,7 @@ class LPTActor(TensorDictModuleBase):
 
     def set_target_return(self, target_return) -> None:
         """Change ``y`` (takes effect at the next episode start)."""
-        y = torch.as_tensor(target_return, dtype=torch.float32)
-        if not torch.isfinite(y).all():
-            raise ValueError(f"target_return must be finite, got {target_return}")
-        self.target_return = y
+        self.target_return = check_target(target_return, "LPTActor: target_return")
 
     def state_specs(self) -> dict:
         gen = self.generator
@@ -282,19 +230,11 @@ class LPTActor(TensorDictModuleBase):
         each plan starts acting (needed with ``plan_bank_start_k``; the actor passes the env's)."""
         y = self.target_return if y is None else torch.as_tensor(y, dtype=torch.float32)
         y = y.to(device).expand(n) if y.ndim == 0 else y.to(device)
-        z0_init = None
-        if self.init_chain is not None:
-            z0_init = self.init_chain.to(device).expand(n, *self.latent_shape).clone()
-        elif self.bank_z0 is not None:
-            near = {}
-            if self.plan_bank_start_k:
-                if observation is None:
-                    raise ValueError("LPTActor.plan: plan_bank_start_k draws near each plan's start; pass "
-                                     "observation= [n, obs_dim]")
-                norm = self.generator.normalize_observation
-                near = dict(bank_obs=norm(self.bank_obs), obs=norm(observation.reshape(n, -1).to(self.bank_obs)),
-                            start_k=self.plan_bank_start_k)
-            z0_init = nearest_return_starts(self.bank_z0, self.bank_returns, y, self.plan_bank_k, **near).to(device)
+        gen = self.generator
+        if self.plan_start.device not in (None, gen.obs_loc.device):  # drawn where the observations are normalised
+            self.plan_start = self.plan_start.to(gen.obs_loc.device)
+        z0_init = draw_starts(self.plan_start, y, observation=observation, normalize=gen.normalize_observation)
+        z0_init = None if z0_init is None else z0_init.to(device, gen.obs_loc.dtype)  # the modules' (.double())
         with torch.enable_grad():
             z0 = infer_plan(self.prior, self.return_head, y, self.latent_shape, guidance_weight=self.guidance_weight,
                             n_steps=self.langevin_steps, step_size=self.langevin_step_size, noise=self.langevin_noise,
@@ -304,7 +244,7 @@ class LPTActor(TensorDictModuleBase):
     def _start_kw(self, obs: torch.Tensor, idx: torch.Tensor) -> dict:
         """``plan``'s ``observation=`` for the envs ``idx``, only where the draw needs it (so that a ``plan``
         overridden with the older ``(n, y, device)`` signature keeps working)."""
-        return {"observation": obs[idx]} if self.plan_bank_start_k else {}
+        return {"observation": obs[idx]} if self.plan_start.start_k else {}
 
     @torch.no_grad()
     def latent(self, z0: torch.Tensor) -> torch.Tensor:
@@ -321,9 +261,7 @@ class LPTActor(TensorDictModuleBase):
         y = td.get(self.target_return_key, None)
         if y is not None:
             y = y.reshape(td.shape[0], -1)[:, 0][idx].float()
-            if not torch.isfinite(y).all():
-                raise ValueError(f"LPTActor: {self.target_return_key!r} is not finite for envs {idx.tolist()}: {y.tolist()}")
-            return y.to(device)
+            return check_target(y, f"LPTActor: {self.target_return_key!r} of envs {idx.tolist()}").to(device)
         y = self.target_return.to(device)
         return y.expand(len(idx)) if y.ndim == 0 else y.reshape(-1)[idx]
 

@@ -49,7 +49,8 @@ from typing import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from .langevin import crop_batch, infer_plan, nearest_return_starts, posterior_chains
+from .langevin import crop_batch, infer_plan, posterior_chains
+from .planning import PlanStart, check_bank_options, check_target, draw_starts
 
 __all__ = ["PlanDiagnostics", "plan_diagnostics", "diagnose_dataset", "diagnose_run", "posterior_chains",
            "action_log_prob_per_step", "crop_batch", "unstable_guidance", "explain", "plan_use_sentence", "main"]
@@ -142,8 +143,7 @@ def _z(loss, z0: torch.Tensor) -> torch.Tensor:
 def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float,
                      guidance_weight: float | Sequence[float] = 1.0,
                      top: TensorDictBase | None = None, n_chains: int = 2, posterior_steps: int = 30,
-                     plan_steps: int = 20, plan_step_size: float | None = None, plan_init: torch.Tensor | None = None,
-                     plan_bank: tuple | None = None, plan_bank_k: int = 16, plan_bank_start_k: int = 0,
+                     plan_steps: int = 20, plan_step_size: float | None = None, plan_start: PlanStart | None = None,
                      prior_draws: int = 8, seed: int = 0, progress: bool = False) -> PlanDiagnostics:
     """Measure whether a trained LPT's plan carries information (see the module docstring).
 
@@ -158,15 +158,10 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
             (everything but ``plan_*``) are computed once and shared.
         top: ``[B_top]`` top-return trajectories (default: the top quarter of ``trajectories``).
         n_chains, posterior_steps: posterior chains per trajectory and their length (from noise).
-        plan_steps, plan_step_size, plan_init: the planning sampler (``plan_init`` ``[*latent_shape]``,
-            e.g. the best training trajectory's chain; default noise).
-        plan_bank, plan_bank_k: ``plan_init="posteriors"``'s starts instead: each plan starts from a bank row
-            drawn among the ``plan_bank_k`` whose returns are nearest its target
-            (:func:`~torchrl_lpt.langevin.nearest_return_starts`); not with ``plan_init``.
-        plan_bank_start_k: with ``N >= 1`` (and a bank ``(z0, returns, first_obs)``), the draw for each top
-            trajectory is among the ``N`` of those whose first observation is nearest that trajectory's own first
-            observation (as :class:`~torchrl_lpt.LPTActor` draws for an episode). Without a bank it has no
-            effect (the plans start from ``plan_init``, as :func:`~torchrl_lpt.factory.make_actor` falls back).
+        plan_steps, plan_step_size: the planning sampler.
+        plan_start: where the plans start, a :class:`~torchrl_lpt.planning.PlanStart` (default noise), drawn as
+            the actor draws (:func:`~torchrl_lpt.planning.draw_starts`); with a ``start_k``, each top
+            trajectory's plan is drawn near that trajectory's own first observation, as the actor's for an episode.
         prior_draws: prior plans per top trajectory; the ``*_gain_top*`` figures are against their mean
             log-likelihood.
         seed: seeds every random draw, so two calls on the same model agree.
@@ -184,13 +179,9 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         raise ValueError(f"prior_draws must be >= 1, got {prior_draws}")
     if n_chains < 2:
         raise ValueError(f"n_chains must be >= 2 (identifiability compares two chains per trajectory), got {n_chains}")
-    if not math.isfinite(float(target_return)):
-        raise ValueError(f"target_return must be finite, got {target_return!r}")
-    if plan_init is not None and plan_bank is not None:
-        raise ValueError("plan_diagnostics: give plan_init (one start) or plan_bank (starts near each target), not both")
-    if plan_bank_start_k and plan_bank is not None and len(plan_bank) != 3:
-        raise ValueError("plan_diagnostics: plan_bank_start_k draws near each trajectory's start: give plan_bank="
-                         "(z0, returns, first_obs), e.g. factory.posterior_bank(..., starts=True)")
+    check_target(target_return, "plan_diagnostics: target_return")
+    gen = loss.action_likelihood
+    start = PlanStart("noise") if plan_start is None else plan_start.fits(loss.latent_shape, gen.obs_dim)
     g = torch.Generator().manual_seed(seed)
     k = loss.tensor_keys
     step_keys = (k.observation, k.action, k.action_mask, k.mask)
@@ -200,7 +191,6 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
         top = batch[torch.argsort(y, descending=True)[: max(2, B // 4)]]
     else:
         top = crop_batch(top.exclude(k.chain, k.chain_valid), k.mask, step_keys)
-    gen = loss.action_likelihood
     from tqdm.auto import tqdm
 
     bar = tqdm(total=4 + n_chains, desc="plan diagnostics: posteriors", disable=not progress, leave=False)
@@ -238,23 +228,15 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
     z_top = _z(loss, z0_top[0])
     # planning for each weight (the posterior figures are shared), then what the plans do to the top
     # trajectories' likelihood against a prior plan
-    init = None if plan_init is None else plan_init.expand(n_top, *loss.latent_shape).clone()
     y_top = top.get(k.return_).float().reshape(n_top)
-
-    near = {}
-    if plan_bank_start_k and plan_bank is not None:  # each top trajectory's plan drawn near its own start
-        first_top = top.get(k.observation)[:, 0].reshape(n_top, -1)
-        near = dict(bank_obs=gen.normalize_observation(plan_bank[2]), obs=gen.normalize_observation(first_top),
-                    start_k=plan_bank_start_k)
+    first_top = top.get(k.observation)[:, 0].reshape(n_top, -1)  # each top trajectory's start
 
     def plan(targets, w):
-        start = None if init is None else init.clone()
-        if plan_bank is not None:
-            start = nearest_return_starts(plan_bank[0], plan_bank[1], targets, plan_bank_k, generator=g, **near)
+        z0_init = draw_starts(start, targets, observation=first_top, normalize=gen.normalize_observation, generator=g)
         with torch.enable_grad():
             return infer_plan(loss.prior, loss.return_head, targets, loss.latent_shape, return_pred_key=k.return_pred,
                               guidance_weight=w, n_steps=plan_steps, step_size=plan_step_size or loss.langevin_step_size,
-                              z0_init=start, generator=g)
+                              z0_init=z0_init, generator=g)
 
     stage("plans")
     plans = [plan(torch.full((n_top,), float(target_return)), w) for w in weights]
@@ -305,10 +287,9 @@ def plan_diagnostics(loss, trajectories: TensorDictBase, *, target_return: float
 
 
 def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_traj: int = 128, n_top: int = 32,
-                     guidance_weight: float | Sequence[float] = 1.0, plan_init: torch.Tensor | None = None,
-                     plan_bank: tuple | None = None, plan_bank_k: int = 16, plan_bank_start_k: int = 0,
-                     plan_steps: int = 20,
-                     plan_step_size: float | None = None, seed: int = 0, progress: bool = False) -> PlanDiagnostics:
+                     guidance_weight: float | Sequence[float] = 1.0, plan_start: PlanStart | None = None,
+                     plan_steps: int = 20, plan_step_size: float | None = None, seed: int = 0,
+                     progress: bool = False) -> PlanDiagnostics:
     """:func:`plan_diagnostics` on ``n_traj`` random trajectories of ``heldout`` (or of ``dataset``, the
     training data, when there is no held-out set) and on its ``n_top`` best ones."""
     source = dataset if heldout is None else heldout
@@ -316,25 +297,23 @@ def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_tra
     rows = torch.randperm(len(source), generator=g)[: min(n_traj, len(source))]
     top = torch.argsort(source.returns, descending=True)[: min(n_top, len(source))]
     return plan_diagnostics(loss, source.data[rows], top=source.data[top], target_return=target_return,
-                            guidance_weight=guidance_weight, plan_init=plan_init, plan_bank=plan_bank,
-                            plan_bank_k=plan_bank_k, plan_bank_start_k=plan_bank_start_k, plan_steps=plan_steps,
+                            guidance_weight=guidance_weight, plan_start=plan_start, plan_steps=plan_steps,
                             plan_step_size=plan_step_size, seed=seed, progress=progress)
 
 
-def diagnose_run(loss, cfg, dataset, *, target_return: float, starts: dict, heldout=None, seed: int = 0,
+def diagnose_run(loss, cfg, dataset, *, target_return: float, plan_start: PlanStart, heldout=None, seed: int = 0,
                  guidance_weights: Sequence[float] | None = None, n_traj: int = 128, plan_steps: int | None = None,
                  plan_step_size: float | None = None, progress: bool = False) -> list[PlanDiagnostics]:
     """The plan diagnostics of a training run, as ``examples/lpt_d4rl.py`` reports them and
     ``python -m torchrl_lpt.diagnostics`` recomputes them from the checkpoint: one
     :class:`PlanDiagnostics` per guidance weight (default ``cfg.guidance_weight`` and
     ``cfg.guidance_weight_ei``: LPT and LPT-EI), on ``heldout`` when there is one, with the
-    run's planning sampler and ``starts`` (:func:`~torchrl_lpt.factory.plan_starts`) and the run's seed.
+    run's planning sampler, ``plan_start`` (:meth:`PlanStart.from_config <torchrl_lpt.planning.PlanStart.from_config>`)
+    and the run's seed.
     The same arguments give the same figures (every draw is seeded)."""
     weights = (cfg.guidance_weight, cfg.guidance_weight_ei) if guidance_weights is None else guidance_weights
     return diagnose_dataset(loss, dataset, heldout=heldout, target_return=target_return, n_traj=n_traj,
-                            guidance_weight=tuple(weights), plan_init=starts["init_chain"],
-                            plan_bank=starts["plan_bank"], plan_bank_k=cfg.plan_bank_k,
-                            plan_bank_start_k=cfg.plan_bank_start_k,
+                            guidance_weight=tuple(weights), plan_start=plan_start,
                             plan_steps=cfg.plan_langevin_steps if plan_steps is None else plan_steps,
                             plan_step_size=plan_step_size or cfg.plan_step_size, seed=seed, progress=progress)
 
@@ -442,7 +421,8 @@ def main(argv=None) -> int:
 
     from .checkpoint import load_checkpoint
     from .data import TrajectoryDataset
-    from .factory import plan_starts, resolve_target, training_split
+    from .factory import training_split
+    from .planning import resolve_target
 
     torch.set_num_threads(1)
     try:
@@ -466,13 +446,12 @@ def main(argv=None) -> int:
                       plan_bank_k=cfg.plan_bank_k if args.plan_bank_k is None else args.plan_bank_k,
                       plan_bank_start_k=(cfg.plan_bank_start_k if args.plan_bank_start_k is None
                                          else args.plan_bank_start_k))
-        if cfg.plan_init != "posteriors" and (args.plan_bank_k is not None or args.plan_bank_start_k is not None):
-            raise ValueError(f"--plan-bank-k and --plan-bank-start-k choose among posteriors: they need "
-                             f"--plan-init posteriors (the plans start from {cfg.plan_init!r})")
+        check_bank_options(cfg.plan_init, k=args.plan_bank_k, start_k=args.plan_bank_start_k)
         seed = int(state.get("extra", {}).get("seed", 0)) if args.seed is None else args.seed
-        starts = plan_starts(cfg, state["chains"], dataset.returns, loss=loss.eval(), dataset=dataset, targets=[target])
+        start = PlanStart.from_config(cfg, state["chains"], dataset.returns, loss=loss.eval(), dataset=dataset,
+                                      targets=[target])
         print(f"plan diagnostics on {where} (a minute or two on a CPU) ...", file=sys.stderr, flush=True)
-        d = diagnose_run(loss, cfg, dataset, target_return=target, starts=starts, heldout=heldout, seed=seed,
+        d = diagnose_run(loss, cfg, dataset, target_return=target, plan_start=start, heldout=heldout, seed=seed,
                          guidance_weights=None if args.guidance_weight is None else (args.guidance_weight,),
                          n_traj=args.n_traj, plan_steps=args.plan_steps, plan_step_size=args.plan_step_size,
                          progress=True)[0]

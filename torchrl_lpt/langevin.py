@@ -33,7 +33,7 @@ from tensordict.utils import NestedKey
 from .modules.wiring import find_part, output_key, single_in_key
 
 __all__ = ["langevin_sample", "LangevinResult", "standard_normal_log_prob", "plan_log_prob", "infer_plan",
-           "check_plan_target", "nearest_return_starts", "posterior_chains", "crop_batch", "MAX_TARGET_SCALES",
+           "check_plan_target", "posterior_chains", "crop_batch", "MAX_TARGET_SCALES",
            "OFFICIAL_LANGEVIN_STEP", "PLAN_LANGEVIN_STEPS"]
 
 OFFICIAL_LANGEVIN_STEP = 0.3**2 / 2  # the tables' 0.3 in the official parametrisation: s = 0.045
@@ -220,50 +220,6 @@ def check_plan_target(y, return_loc: float = 0.0, return_scale: float = 1.0) -> 
             f"[{lo:g}, {hi:g}]. Aim near the data's best returns, and plan with guidance_weight > 1 (LPT-EI) "
             "to exploit."
         )
-
-
-def nearest_return_starts(bank: torch.Tensor, bank_returns: torch.Tensor, y: torch.Tensor, k: int, *,
-                          bank_obs: torch.Tensor | None = None, obs: torch.Tensor | None = None, start_k: int = 0,
-                          generator: torch.Generator | None = None) -> torch.Tensor:
-    """Plan starts ``[n, *latent_shape]`` for targets ``y`` ``[n]``: each a ``bank`` row drawn at random among the
-    ``k`` whose ``bank_returns`` are nearest its target (all of them when the bank holds fewer).
-
-    With a bank of posterior ``z0``'s of training trajectories (e.g. their persistent chains,
-    :func:`~torchrl_lpt.factory.chain_bank`), a draw is a Monte-Carlo sample of
-    ``p(z0 | y) = E_{tau ~ p(tau | y)}[p(z0 | tau, y)]`` from the data: it lies where the generator was
-    trained, which the Langevin chain on ``p(z0) p(y | z)^w`` need not reach (docs/model.md, "Plans that start from the posteriors near the target").
-
-    ``start_k >= 1`` conditions the draw on where the episode starts as well: among those ``k``, the draw is
-    among the ``start_k`` whose trajectory's first observation ``bank_obs`` ``[M, obs_dim]`` is nearest (Euclidean)
-    ``obs`` ``[n, obs_dim]``, each plan's own -- a Monte-Carlo sample of ``p(z0 | y, s_0)``. Give both in the space
-    the distance should be measured in (the actor uses the generator's normalised observations).
-    """
-    if bank.ndim < 2 or len(bank) == 0:
-        raise ValueError(f"bank must be [M >= 1, *latent_shape], got {tuple(bank.shape)}")
-    if tuple(bank_returns.shape) != (len(bank),):
-        raise ValueError(f"bank_returns must be [{len(bank)}] (one return per bank row), got {tuple(bank_returns.shape)}")
-    if k < 1:
-        raise ValueError(f"k must be >= 1, got {k}")
-    if start_k < 0:
-        raise ValueError(f"start_k must be >= 0 (0: the return alone), got {start_k}")
-    y = torch.as_tensor(y, dtype=torch.float32).reshape(-1).to(bank_returns.device)
-    k = min(int(k), len(bank))
-    distance = (bank_returns.float()[None, :] - y[:, None]).abs()  # [n, M]
-    nearest = distance.topk(k, dim=1, largest=False).indices  # [n, k]
-    if start_k:
-        if bank_obs is None or obs is None:
-            raise ValueError("start_k >= 1 draws near each plan's start: give bank_obs [M, obs_dim] and obs [n, obs_dim]")
-        if bank_obs.ndim != 2 or len(bank_obs) != len(bank):
-            raise ValueError(f"bank_obs must be [{len(bank)}, obs_dim] (one first observation per bank row), "
-                             f"got {tuple(bank_obs.shape)}")
-        obs = obs.to(bank_obs.device, torch.float32)
-        if tuple(obs.shape) != (len(y), bank_obs.shape[1]):
-            raise ValueError(f"obs must be [{len(y)}, {bank_obs.shape[1]}] (one start per target), got {tuple(obs.shape)}")
-        start_distance = (bank_obs.float()[nearest] - obs[:, None]).norm(dim=-1)  # [n, k]
-        near = start_distance.topk(min(int(start_k), k), dim=1, largest=False).indices
-        nearest = nearest.gather(1, near)  # [n, start_k]: near y, and nearest the start among those
-    pick = torch.randint(nearest.shape[1], (len(y), 1), generator=generator)  # on the CPU, as a CPU generator
-    return bank[nearest.gather(1, pick.to(nearest.device)).squeeze(1)].clone()
 
 
 def infer_plan(

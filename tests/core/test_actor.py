@@ -6,6 +6,7 @@ from torchrl.envs import Compose, DoubleToFloat, GymEnv, InitTracker, SerialEnv,
 
 from torchrl_lpt.actor import LPTActor
 from torchrl_lpt.modules import make_prior, make_return_head, make_trajectory_generator
+from torchrl_lpt.planning import PlanBank, PlanStart
 
 LATENT = (2, 8)
 
@@ -89,7 +90,7 @@ def test_posteriors_plan_starts_at_a_bank_row_near_each_envs_target():
     """plan_init='posteriors': each env's plan is drawn among the k bank rows whose returns are nearest its target."""
     bank = torch.arange(6.0)[:, None, None].expand(6, *LATENT).clone()  # row i is all i: which row is readable
     returns = torch.tensor([0.0, 10.0, 20.0, 30.0, 40.0, 50.0])
-    actor = make_actor(plan_init="posteriors", plan_bank=(bank, returns), plan_bank_k=2, langevin_steps=0)
+    actor = make_actor(plan_init="posteriors", plan_bank=PlanBank(bank, returns), plan_bank_k=2, langevin_steps=0)
     N = 200
     td = TensorDict({"observation": torch.randn(N, 3), "is_init": torch.ones(N, 1, dtype=torch.bool),
                      "target_return": torch.tensor([[48.0], [1.0]]).repeat(N // 2, 1)}, [N])
@@ -104,8 +105,14 @@ def test_posteriors_plan_starts_at_a_bank_row_near_each_envs_target():
     torch.manual_seed(0)
     moved = actor(td)["next", "lpt_z0"]
     assert not torch.equal(moved, z0) and (moved - z0).abs().mean() < 1.0
-    # the bank is part of the actor's state
-    assert torch.equal(actor.state_dict()["bank_returns"], returns)
+    # the actor holds the bank as its PlanStart; one PlanStart given whole plans the same
+    assert torch.equal(actor.plan_start.bank.returns, returns)
+    same = LPTActor(actor.prior, actor.trajectory_generator, actor.return_head, target_return=1.0, langevin_steps=3,
+                    plan_start=PlanStart("posteriors", bank=PlanBank(bank, returns), k=2)).eval()
+    torch.manual_seed(0)
+    assert torch.equal(same(td)["next", "lpt_z0"], moved)
+    with pytest.raises(ValueError, match="not both"):
+        make_actor(plan_start=actor.plan_start, plan_bank_k=2)
 
 
 def test_posteriors_near_the_start_plan_the_bank_row_that_started_nearest_in_normalised_units():
@@ -119,14 +126,15 @@ def test_posteriors_near_the_start_plan_the_bank_row_that_started_nearest_in_nor
     returns = torch.tensor([10.0, 10.0, 10.0, 0.0])
     first = torch.tensor([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [1.0, 40.0, 0.0], [1.0, 0.0, 0.0]])
     actor = LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=10.0, plan_init="posteriors",
-                     plan_bank=(bank, returns, first), plan_bank_k=3, plan_bank_start_k=1, langevin_steps=0).eval()
+                     plan_bank=PlanBank(bank, returns, first), plan_bank_k=3, plan_bank_start_k=1,
+                     langevin_steps=0).eval()
     obs = torch.tensor([[1.0, 0.0, 0.0], [2.6, 0.0, 0.0], [0.1, 0.0, 0.0]])
     td = TensorDict({"observation": obs, "is_init": torch.ones(3, 1, dtype=torch.bool)}, [3])
     out = actor(td)
     # env 0 starts at (1, 0): raw distances 1 (row 0), 2 (row 1), 40 (row 2), 0 (row 3, but return 0: not among
     # the k = 3); normalised, row 2 is 0.4 away and nearest. Env 1 (2.6, 0): row 1 (0.4). Env 2 (0.1, 0): row 0.
     assert out["next", "lpt_z0"][:, 0, 0].tolist() == [2.0, 1.0, 0.0]
-    assert torch.equal(actor.state_dict()["bank_obs"], first)
+    assert torch.equal(actor.plan_start.bank.first_obs, first)
     # a replan mid-episode draws near the current observation
     nxt = out["next"].clone().set("observation", torch.tensor([[0.0, 0.0, 0.0]] * 3))
     nxt.set("is_init", torch.zeros(3, 1, dtype=torch.bool)).set("lpt_replan", torch.tensor([[True], [False], [False]]))
@@ -134,16 +142,16 @@ def test_posteriors_near_the_start_plan_the_bank_row_that_started_nearest_in_nor
     assert again.tolist() == [0.0, 1.0, 0.0]  # env 0 now at (0, 0): row 0; the others keep their plans
     with pytest.raises(ValueError, match="pass observation="):
         actor.plan(2)
-    with pytest.raises(ValueError, match=r"first_obs \[4, 3\] finite"):
+    with pytest.raises(ValueError, match=r"the PlanBank needs first_obs \[M, obs_dim\]"):
         LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, plan_init="posteriors",
-                 plan_bank=(bank, returns), plan_bank_start_k=1)
-    with pytest.raises(ValueError, match=r"first_obs \[4, 3\] finite"):
+                 plan_bank=PlanBank(bank, returns), plan_bank_start_k=1)
+    with pytest.raises(ValueError, match=r"first_obs must be \[4, 3\], got \(4, 2\)"):
         LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, plan_init="posteriors",
-                 plan_bank=(bank, returns, first[:, :2]), plan_bank_start_k=1)
+                 plan_bank=PlanBank(bank, returns, first[:, :2]), plan_bank_start_k=1)
     with pytest.raises(ValueError, match="plan_bank_start_k must be an int >= 0"):
         LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, plan_init="posteriors",
-                 plan_bank=(bank, returns, first), plan_bank_start_k=-1)
-    with pytest.raises(ValueError, match="with plan_init='posteriors' only"):
+                 plan_bank=PlanBank(bank, returns, first), plan_bank_start_k=-1)
+    with pytest.raises(ValueError, match="need plan_init='posteriors'"):
         LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, plan_bank_start_k=2)
 
 
@@ -151,15 +159,15 @@ def test_posteriors_plan_init_refuses_a_bad_bank():
     bank, returns = torch.randn(3, *LATENT), torch.tensor([1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="needs plan_bank"):
         make_actor(plan_init="posteriors")
-    with pytest.raises(ValueError, match="must be \\[M >= 1"):
-        make_actor(plan_init="posteriors", plan_bank=(bank[:, 0], returns))
-    with pytest.raises(ValueError, match="returns must be \\[3\\]"):
-        make_actor(plan_init="posteriors", plan_bank=(bank, returns[:2]))
-    with pytest.raises(ValueError, match="returns must be"):
-        make_actor(plan_init="posteriors", plan_bank=(bank, torch.tensor([1.0, float("nan"), 3.0])))
+    with pytest.raises(ValueError, match="must be \\[M >= 1, \\*\\(2, 8\\)\\]"):
+        make_actor(plan_init="posteriors", plan_bank=PlanBank(bank[:, 0], returns))
+    with pytest.raises(TypeError, match="plan_bank must be a torchrl_lpt.planning.PlanBank, got a tuple: pass PlanBank"):
+        make_actor(plan_init="posteriors", plan_bank=(bank, returns))
     with pytest.raises(ValueError, match="plan_bank_k must be"):
-        make_actor(plan_init="posteriors", plan_bank=(bank, returns), plan_bank_k=0)
-    with pytest.raises(ValueError, match="with plan_init='posteriors' only"):
-        make_actor(plan_init="noise", plan_bank=(bank, returns))
+        make_actor(plan_init="posteriors", plan_bank=PlanBank(bank, returns), plan_bank_k=0)
+    with pytest.raises(ValueError, match="plan_bank choose among posteriors: they need plan_init='posteriors'"):
+        make_actor(plan_init="noise", plan_bank=PlanBank(bank, returns))
+    with pytest.raises(ValueError, match="init_chain of shape \\(2, 8\\), got \\(8,\\)"):
+        make_actor(init_chain=bank[0, 0])
     with pytest.raises(ValueError, match="'noise', 'chain' or 'posteriors'"):
         make_actor(plan_init="bank")

@@ -7,6 +7,7 @@ from test_core_learning import fit, two_mode_dataset
 from torchrl_lpt import LPTLoss
 from torchrl_lpt.diagnostics import action_log_prob_per_step, plan_diagnostics
 from torchrl_lpt.modules import make_prior, make_return_head, make_trajectory_generator
+from torchrl_lpt.planning import PlanBank, PlanStart
 
 LATENT = (2, 8)
 
@@ -100,7 +101,7 @@ def test_bad_input_is_named():
     loss = make_loss().eval()
     with pytest.raises(ValueError, match="at least 2 trajectories"):
         plan_diagnostics(loss, two_mode_dataset(1), target_return=1.0)
-    with pytest.raises(ValueError, match="target_return must be finite"):
+    with pytest.raises(ValueError, match="target_return: target return y must be finite"):
         plan_diagnostics(loss, two_mode_dataset(4), target_return=float("nan"))
     with pytest.raises(ValueError, match="prior_draws must be >= 1, got 0"):
         plan_diagnostics(loss, two_mode_dataset(4), target_return=1.0, prior_draws=0)
@@ -166,34 +167,38 @@ def test_plans_from_a_bank_of_posteriors_are_the_posteriors_near_the_target():
     train = two_mode_dataset(32)
     z0, _, _ = posterior_chains(loss, train.exclude("z0_chain", "z0_chain_valid"), n_chains=1, n_steps=30,
                                 generator=torch.Generator().manual_seed(0))
-    bank = (z0[0].detach(), train["return"])
+    bank = PlanBank(z0[0], train["return"])
     held = two_mode_dataset(32)
-    kw = dict(posterior_steps=30, plan_steps=0, plan_bank=bank, plan_bank_k=8)
+    kw = dict(posterior_steps=30, plan_steps=0, plan_start=PlanStart("posteriors", bank=bank, k=8))
     high = plan_diagnostics(loss, held, target_return=1.0, **kw)
     # the 8 nearest y = 1 are mode-A posteriors: the top trajectories (mode A) as likely as under their own
     assert high.plan_gain_top > 0.5 * high.posterior_gain_top > 0, high
     low = plan_diagnostics(loss, held, target_return=0.0, **kw)
     assert low.plan_gain_top < 0 < low.posterior_gain_top, low  # mode-B posteriors: the other behaviour
     # the draws follow the bank's returns: labelled the other way round, y = 1 draws mode-B posteriors
-    swapped = plan_diagnostics(loss, held, target_return=1.0, **(kw | dict(plan_bank=(bank[0], 1 - bank[1]))))
+    swapped = plan_diagnostics(loss, held, target_return=1.0,
+                               **(kw | dict(plan_start=PlanStart(bank=PlanBank(bank.z0, 1 - bank.returns), k=8))))
     assert swapped.plan_gain_top < 0, swapped
     # k = 1 and no step: the plan is the bank row whose return is nearest the target
-    one = plan_diagnostics(loss, held, target_return=1.0, **(kw | dict(plan_bank_k=1)))
-    nearest = bank[0][(bank[1] - 1.0).abs().argmin()]
+    one = plan_diagnostics(loss, held, target_return=1.0, **(kw | dict(plan_start=PlanStart(bank=bank, k=1))))
+    nearest = bank.z0[(bank.returns - 1.0).abs().argmin()]
     assert one.plan_z0_norm == pytest.approx(float(nearest.flatten().norm()), rel=1e-5)
-    with pytest.raises(ValueError, match="not both"):
-        plan_diagnostics(loss, held, target_return=1.0, plan_init=nearest, **kw)
+    # one chain for every plan: with no step, the plan is that chain
+    chain = plan_diagnostics(loss, held, target_return=1.0, **(kw | dict(plan_start=PlanStart(chain=nearest))))
+    assert chain.plan_z0_norm == pytest.approx(one.plan_z0_norm, rel=1e-6)
+    with pytest.raises(ValueError, match=r"plan_bank's z0 must be \[M >= 1, \*\(2, 8\)\]"):
+        plan_diagnostics(loss, held, target_return=1.0, plan_start=PlanStart(bank=PlanBank(bank.z0[:, :1], bank.returns)))
 
 
 def test_posterior_bank_holds_fresh_posteriors_of_the_trajectories_nearest_each_target():
     from torchrl_lpt.data import TrajectoryDataset
-    from torchrl_lpt.factory import posterior_bank
 
     torch.manual_seed(0)
     loss = trained(make_loss(latent_init="default"))
     data = two_mode_dataset(16)  # even rows: mode A, return about 1; odd rows: mode B, about 0
     dataset = TrajectoryDataset(data)
-    z0, returns = posterior_bank(loss, dataset, [0.0, 1.0, 1.01], k=2, n_steps=30)
+    bank = PlanBank.infer(loss, dataset, [0.0, 1.0, 1.01], k=2, n_steps=30)
+    z0, returns = bank.z0, bank.returns
     expected = []  # nearest first, target by target, each trajectory once (1.01 shares one with 1.0)
     for y in (0.0, 1.0, 1.01):
         expected += [r for r in sorted(range(16), key=lambda i: abs(float(data["return"][i]) - y))[:2] if r not in expected]
@@ -205,12 +210,14 @@ def test_posterior_bank_holds_fresh_posteriors_of_the_trajectories_nearest_each_
     swap = torch.tensor([2, 3, 0, 1])  # a mode-A posterior for the mode-B rows and back
     other = action_log_prob_per_step(loss, data[rows[:4]], loss.latent(z0[swap]).detach())
     assert (own[:4] > other + 0.1).all(), (own, other)
-    again, _ = posterior_bank(loss, dataset, [0.0, 1.0, 1.01], k=2, n_steps=30)
-    assert torch.equal(z0, again)  # seeded
+    again = PlanBank.infer(loss, dataset, [0.0, 1.0, 1.01], k=2, n_steps=30)
+    assert torch.equal(z0, again.z0) and bank.first_obs is None  # seeded; starts=True keeps the first observations
+    assert torch.equal(PlanBank.infer(loss, dataset, [0.0], k=2, n_steps=1, starts=True).first_obs,
+                       data["observation"][rows[:2], 0])
     for bad, match in ((dict(targets=[]), "at least one"), (dict(targets=[float("nan")]), "finite"),
                        (dict(targets=[1.0], k=0), "k and n_steps must be >= 1")):
         with pytest.raises(ValueError, match=match):
-            posterior_bank(loss, dataset, **bad)
+            PlanBank.infer(loss, dataset, **bad)
 
 
 def start_mode_dataset(n=64, T=8):
@@ -234,17 +241,12 @@ def test_plans_drawn_near_the_start_reach_the_behaviour_the_return_does_not_tell
     fit(loss, train, steps=150)
     z0, _, _ = posterior_chains(loss, train.exclude("z0_chain", "z0_chain_valid"), n_chains=1, n_steps=30,
                                 generator=torch.Generator().manual_seed(0))
-    bank = (z0[0].detach(), train["return"], train["observation"][:, 0])
+    bank = PlanBank(z0[0], train["return"], train["observation"][:, 0])
     held = start_mode_dataset(32)
-    kw = dict(posterior_steps=30, plan_steps=0, plan_bank=bank, plan_bank_k=64, top=held)
-    by_return = plan_diagnostics(loss, held, target_return=1.0, **kw)
-    near = plan_diagnostics(loss, held, target_return=1.0, plan_bank_start_k=4, **kw)
+    kw = dict(posterior_steps=30, plan_steps=0, top=held)
+    by_return = plan_diagnostics(loss, held, target_return=1.0, plan_start=PlanStart(bank=bank, k=64), **kw)
+    near = plan_diagnostics(loss, held, target_return=1.0, plan_start=PlanStart(bank=bank, k=64, start_k=4), **kw)
     # the return draws either behaviour; the start draws the trajectory's own (its 4 nearest starts share its sign)
     assert near.plan_gain_top > 0.5 * near.posterior_gain_top > 0, near
     assert near.plan_gain_top > by_return.plan_gain_top + 0.25 * near.posterior_gain_top, (near, by_return)
-    # without a bank the start has nothing to draw from: the plans are plan_init's, as make_actor falls back
-    plain = dict(posterior_steps=30, plan_steps=0, top=held)
-    assert plan_diagnostics(loss, held, target_return=1.0, plan_bank_start_k=4, **plain) == \
-        plan_diagnostics(loss, held, target_return=1.0, **plain)
-    with pytest.raises(ValueError, match="give plan_bank=\\(z0, returns, first_obs\\)"):
-        plan_diagnostics(loss, held, target_return=1.0, plan_bank_start_k=4, **(kw | dict(plan_bank=bank[:2])))
+
