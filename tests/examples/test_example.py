@@ -165,14 +165,16 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     of a trajectory near the target."""
     from torchrl_lpt.data import TrajectoryDataset
     from torchrl_lpt.diagnostics import main as diagnose
-    from torchrl_lpt.factory import chain_bank, training_split
+    from torchrl_lpt.factory import training_split
+    from torchrl_lpt.planning import PlanBank
 
     root, out, _ = smoke
     path = out / "seed0" / "checkpoint.pt"
     state = safe_load(path)
     train, _ = training_split(TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root)),
                               int(state["spec"]["n_traj"]))
-    bank = chain_bank(state["chains"], train.returns)
+    bank = PlanBank.from_chains(state["chains"], train.returns)
+    bank = (bank.z0, bank.returns)
     k = state["config"]["plan_bank_k"]
     assert diagnose([str(path), "--root", str(root), "--n-traj", "4", "--json", "--plan-init", "posteriors",
                      "--plan-bank", "chains", "--plan-steps", "0"]) == 0
@@ -190,7 +192,7 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     two = bank[0][torch.argsort((bank[1] - near["target_return"]).abs())[:2]].flatten(1).norm(dim=-1)
     assert float(two.min()) - 1e-4 <= near["plan_z0_norm"] <= float(two.max()) + 1e-4
     assert diagnose([str(path), "--root", str(root), "--plan-init", "chain", "--plan-bank-start-k", "1"]) == 2
-    assert "need --plan-init posteriors" in capsys.readouterr().err
+    assert "need plan_init='posteriors' (--plan-init posteriors)" in capsys.readouterr().err
     # the example, trained with plan_init=posteriors: the actors get a bank of the trajectories near the target
     made = []
     from torchrl_lpt import diagnostics as diagnostics_module, factory
@@ -204,10 +206,10 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     monkeypatch.setattr(factory, "make_actor", spy)  # the example imports it when it runs
     with contextlib.redirect_stdout(io.StringIO()):
         result = example.main(no_baselines(tiny_args(root, tmp_path / "run", "plan_init=posteriors", "plan_bank_k=3")))
-    final = made[-1]
-    assert final["init_chain"] is None
+    final = made[-1]["plan_start"]
+    assert final.init == "posteriors" and final.chain is None and final.k == 3
     # fresh posteriors (the default plan_bank) of the 3 trajectories nearest the target (data_max: the best 3)
-    assert sorted(final["plan_bank"][1].tolist()) == pytest.approx(sorted(train.returns.float().tolist())[-3:])
+    assert sorted(final.bank.returns.tolist()) == pytest.approx(sorted(train.returns.float().tolist())[-3:])
     assert set(result["per_seed"][0]["scores"]) >= {"LPT", "LPT-EI"}
     made.clear()
     with contextlib.redirect_stdout(io.StringIO()):
@@ -219,7 +221,7 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     assert "Planner: plans start from the best training trajectory's chain" in (out / "results.md").read_text()
     chains = safe_load(tmp_path / "run2" / "seed0" / "checkpoint.pt")["chains"]
     valid = chains["z0_chain_valid"].bool()
-    assert torch.equal(made[-1]["plan_bank"][0], chains["z0_chain"][valid])  # plan_bank=chains: the stored chains
+    assert torch.equal(made[-1]["plan_start"].bank.z0, chains["z0_chain"][valid])  # plan_bank=chains: the stored chains
     # plan_bank_start_k: the bank carries each trajectory's first observation, and the actors draw near the start
     made.clear()
     diagnosed, real_diagnose = [], diagnostics_module.diagnose_dataset
@@ -232,25 +234,28 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     with contextlib.redirect_stdout(io.StringIO()):
         example.main(no_baselines(tiny_args(root, tmp_path / "run3", "plan_init=posteriors", "plan_bank_k=3",
                                             "plan_bank_start_k=2")))
-    assert diagnosed and all(kw["plan_bank_start_k"] == 2 and len(kw["plan_bank"]) == 3 for kw in diagnosed)
-    z0, returns, first = made[-1]["plan_bank"]
+    assert diagnosed and all(kw["plan_start"].start_k == 2 and kw["plan_start"].bank.first_obs is not None
+                             for kw in diagnosed)
+    start = made[-1]["plan_start"]
+    returns, first = start.bank.returns, start.bank.first_obs
     from torchrl_lpt.checkpoint import load_checkpoint
     from torchrl_lpt.factory import make_actor as product_make_actor
-    from torchrl_lpt.factory import nearest_return_rows
+    from torchrl_lpt.planning import nearest_return_rows
 
     rows = nearest_return_rows(train.returns, [float(train.returns.max())], 3)  # the target: data_max
     assert torch.equal(returns, train.returns.float()[rows])
     assert torch.equal(first, train.data["observation"][rows, 0])
     loss3, cfg3, _ = load_checkpoint(tmp_path / "run3" / "seed0" / "checkpoint.pt")
     assert cfg3.plan_bank_start_k == 2
-    actor = product_make_actor(loss3, cfg3, target_return=float(returns.max()), plan_bank=made[-1]["plan_bank"])
-    assert actor.plan_bank_start_k == 2 and torch.equal(actor.bank_obs, first)
+    actor = product_make_actor(loss3, cfg3, target_return=float(returns.max()), plan_start=start)
+    assert actor.plan_start.start_k == 2 and torch.equal(actor.plan_start.bank.first_obs, first)
 
 
 def test_diagnostics_cli_sets_the_planning_sampler(smoke, capsys):
     from torchrl_lpt.data import TrajectoryDataset
     from torchrl_lpt.diagnostics import main as diagnose
-    from torchrl_lpt.factory import best_chain, training_split
+    from torchrl_lpt.factory import training_split
+    from torchrl_lpt.planning import best_chain
 
     root, out, _ = smoke
     path = out / "seed0" / "checkpoint.pt"
@@ -305,7 +310,8 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
     # --plan-init posteriors, 0 steps: each plan is a fresh posterior of a trajectory near its target
     from torchrl_lpt.checkpoint import load_checkpoint
     from torchrl_lpt.data import TrajectoryDataset
-    from torchrl_lpt.factory import posterior_bank, training_split
+    from torchrl_lpt.factory import training_split
+    from torchrl_lpt.planning import PlanBank, PlanStart
 
     sweep.main(ckpt + ["--targets", "data_max", "--weights", "1", "--episodes", "2", "--plan-steps", "0",
                        "--plan-init", "posteriors", "--out", str(tmp_path / "post.json")])
@@ -313,19 +319,19 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
     loss, cfg, _ = load_checkpoint(out / "seed0" / "checkpoint.pt")
     train, _ = training_split(TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root)),
                               int(state["spec"]["n_traj"]))
-    bank = posterior_bank(loss.eval(), train, [row["y"]], cfg.plan_bank_k)
-    norms = bank[0].flatten(1).norm(dim=1)
+    bank = PlanBank.infer(loss.eval(), train, [row["y"]], cfg.plan_bank_k)
+    norms = bank.z0.flatten(1).norm(dim=1)
     assert float(norms.min()) - 1e-4 <= row["plan_z0_norm"] <= float(norms.max()) + 1e-4
     # the same 64 draws from that bank (the sweep plans 64 after seeding 0): the same mean norm
     from dataclasses import replace
 
     from torchrl_lpt.factory import make_actor
 
-    actor = make_actor(loss, replace(cfg, plan_init="posteriors", plan_langevin_steps=0), target_return=row["y"],
-                       plan_bank=bank)
+    actor = make_actor(loss, replace(cfg, plan_langevin_steps=0), target_return=row["y"],
+                       plan_start=PlanStart(bank=bank, k=cfg.plan_bank_k))
     torch.manual_seed(0)
     z0, _ = actor.plan(64)
-    assert all(any(torch.equal(p, b) for b in bank[0]) for p in z0)
+    assert all(any(torch.equal(p, b) for b in bank.z0) for p in z0)
     assert row["plan_z0_norm"] == pytest.approx(float(z0.flatten(1).norm(dim=1).mean()), rel=1e-6)
     # --plan-bank-start-k 1: each episode plays the posterior of the trajectory, among the k nearest y, that started
     # nearest its own start (the bank's first observations travel with it)
@@ -335,7 +341,7 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
     near = json.loads((tmp_path / "near.json").read_text())
     assert (near["plan_init"], near["plan_bank_k"], near["plan_bank_start_k"]) == ("posteriors", 3, 1)
     for bad, msg in ((["--plan-bank-start-k", "-1"], "plan_bank_start_k=-1 is invalid"),
-                     (["--plan-init", "chain", "--plan-bank-start-k", "2"], "need --plan-init posteriors")):
+                     (["--plan-init", "chain", "--plan-bank-start-k", "2"], "need plan_init='posteriors'")):
         with pytest.raises(SystemExit):
             sweep.main(ckpt + ["--episodes", "1"] + bad)
         assert msg in capsys.readouterr().err
@@ -437,7 +443,7 @@ def test_unknown_preset_and_nan_target_are_refused(smoke, tmp_path):
     root, _, _ = smoke
     with pytest.raises(KeyError, match="unknown preset 'nope'; expected one of"):
         example.main(tiny_args(root, tmp_path, "--preset", "nope"))
-    with pytest.raises(ValueError, match="target return must be finite, got nan"):
+    with pytest.raises(ValueError, match="target return y must be finite, got \\[nan\\]"):
         example.main(tiny_args(root, tmp_path, "--target-return", "nan"))
     with pytest.raises(KeyError, match="unknown LPTConfig field 'hiddn'"):
         example.main(tiny_args(root, tmp_path, "hiddn=3"))
@@ -662,8 +668,8 @@ def test_posterior_plans_play_the_posteriors_of_the_trajectories_nearest_each_ta
     res = contrast.contrast([tmp_path / "post.json"], ("data_max", 1.0), ("0", 1.0))
     assert res["policy"] == "lpt-posteriors" and len(res["per_seed"]) == 1
     # the fresh bank: posteriors of those k trajectories (30 steps from noise, the final model)
-    bank, bank_returns = plans.posterior_bank(loss.eval(), train, float(max(returns)), 3)
-    assert bank.shape == (3, *loss.latent_shape) and sorted(bank_returns.tolist()) == pytest.approx(returns[-3:])
+    bank = plans.PlanBank.infer(loss.eval(), train, float(max(returns)), 3)
+    assert bank.z0.shape == (3, *loss.latent_shape) and sorted(bank.returns.tolist()) == pytest.approx(returns[-3:])
     # --bank chains: the product's plan_init='posteriors' (the stored chains), the same nearest returns
     plans.main([str(path), "--root", str(root), "--targets", "data_max", "--k", "3", "--episodes", "2",
                 "--bank", "chains", "--plan-steps", "2", "--out", str(tmp_path / "chains.json")])
