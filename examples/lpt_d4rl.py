@@ -412,7 +412,7 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
     """Train one seed (data-parallel under torchrun), then evaluate it on rank 0; other ranks return None."""
     from torchrl_lpt import plots
     from torchrl_lpt.checkpoint import atomic_save
-    from torchrl_lpt.diagnostics import diagnose_dataset, diagnose_run, explain, plan_use_sentence, unstable_guidance
+    from torchrl_lpt.diagnostics import diagnose_run, explain, plan_use_sentence, unstable_guidance
     from torchrl_lpt.eval import evaluate
     from torchrl_lpt.factory import make_actor
     from torchrl_lpt.planning import PlanStart
@@ -430,8 +430,8 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         actor = make_actor(loss, cfg, target_return=target, plan_start=start)
         metrics = evaluate(actor, make_env, seed=10_000 + seed, **eval_kw).summary()
         # the plan diagnostics as training goes (logged as diag/*): is the posterior collapsing?
-        d = diagnose_dataset(loss, dataset, heldout=heldout, target_return=target, plan_start=start, n_traj=32,
-                             n_top=8, plan_steps=cfg.plan_langevin_steps, plan_step_size=cfg.plan_step_size, seed=seed)
+        d = diagnose_run(loss, cfg, dataset, target_return=target, plan_start=start, heldout=heldout, seed=seed,
+                         guidance_weights=(1.0,), n_traj=32, n_top=8)[0]
         return metrics | {f"diag/{k}": v for k, v in d.to_dict().items() if k != "n_traj"}
 
     # Algorithm 1. TrainingRun builds the model, optimizer and replay buffer (with a chain per trajectory),

@@ -302,8 +302,9 @@ def diagnose_dataset(loss, dataset, *, target_return: float, heldout=None, n_tra
 
 
 def diagnose_run(loss, cfg, dataset, *, target_return: float, plan_start: PlanStart, heldout=None, seed: int = 0,
-                 guidance_weights: Sequence[float] | None = None, n_traj: int = 128, plan_steps: int | None = None,
-                 plan_step_size: float | None = None, progress: bool = False) -> list[PlanDiagnostics]:
+                 guidance_weights: Sequence[float] | None = None, n_traj: int = 128, n_top: int = 32,
+                 plan_steps: int | None = None, plan_step_size: float | None = None,
+                 progress: bool = False) -> list[PlanDiagnostics]:
     """The plan diagnostics of a training run, as ``examples/lpt_d4rl.py`` reports them and
     ``python -m torchrl_lpt.diagnostics`` recomputes them from the checkpoint: one
     :class:`PlanDiagnostics` per guidance weight (default ``cfg.guidance_weight`` and
@@ -312,7 +313,7 @@ def diagnose_run(loss, cfg, dataset, *, target_return: float, plan_start: PlanSt
     and the run's seed.
     The same arguments give the same figures (every draw is seeded)."""
     weights = (cfg.guidance_weight, cfg.guidance_weight_ei) if guidance_weights is None else guidance_weights
-    return diagnose_dataset(loss, dataset, heldout=heldout, target_return=target_return, n_traj=n_traj,
+    return diagnose_dataset(loss, dataset, heldout=heldout, target_return=target_return, n_traj=n_traj, n_top=n_top,
                             guidance_weight=tuple(weights), plan_start=plan_start,
                             plan_steps=cfg.plan_langevin_steps if plan_steps is None else plan_steps,
                             plan_step_size=plan_step_size or cfg.plan_step_size, seed=seed, progress=progress)

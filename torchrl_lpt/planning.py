@@ -165,7 +165,8 @@ class PlanBank:
         return PlanBank(self.z0[index], self.returns[index], None if self.first_obs is None else self.first_obs[index])
 
     @classmethod
-    def from_chains(cls, chains: dict, returns: torch.Tensor, first_obs: torch.Tensor | None = None) -> "PlanBank | None":
+    def from_chains(cls, chains: dict, returns: torch.Tensor,
+                    first_obs: torch.Tensor | None = None) -> "PlanBank | None":
         """The stored chains (``{"z0_chain": [N, *latent_shape], "z0_chain_valid": [N]}``, a checkpoint's or
         :func:`~torchrl_lpt.chains.chain_columns`) of the trajectories that have one, with their ``returns`` ``[N]``
         and ``first_obs`` ``[N, obs_dim]`` (:func:`first_observations`) when given -- ``plan_bank="chains"``;
@@ -283,7 +284,8 @@ class PlanStart:
         reads ``obs_dim`` observations."""
         latent_shape = tuple(latent_shape)
         if self.chain is not None and tuple(self.chain.shape) != latent_shape:
-            raise ValueError(f"plan_init='chain' needs init_chain of shape {latent_shape}, got {tuple(self.chain.shape)}")
+            raise ValueError(f"plan_init='chain' needs init_chain of shape {latent_shape}, "
+                             f"got {tuple(self.chain.shape)}")
         if self.bank is not None:
             if tuple(self.bank.z0.shape[1:]) != latent_shape:
                 raise ValueError(f"plan_bank's z0 must be [M >= 1, *{latent_shape}], got {tuple(self.bank.z0.shape)}")
@@ -348,8 +350,8 @@ def draw_starts(start: PlanStart, y, *, observation: torch.Tensor | None = None,
     if start.start_k:
         obs_dim = bank.first_obs.shape[1]
         if observation is None or observation.numel() != len(y) * obs_dim:
-            raise ValueError(f"plan_bank_start_k draws near each plan's start: pass observation= [{len(y)}, {obs_dim}], "
-                             f"got {None if observation is None else tuple(observation.shape)}")
+            raise ValueError(f"plan_bank_start_k draws near each plan's start: pass observation= "
+                             f"[{len(y)}, {obs_dim}], got {None if observation is None else tuple(observation.shape)}")
         normalize = normalize or (lambda x: x)
         first = normalize(bank.first_obs)
         obs = normalize(observation.reshape(len(y), -1).to(bank.first_obs)).float()

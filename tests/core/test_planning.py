@@ -1,4 +1,5 @@
-"""torchrl_lpt.planning: the plan bank, the one draw of plan starts, and the rules, each checked where a value enters."""
+"""torchrl_lpt.planning: the plan bank, the one draw of plan starts, and the rules, each checked where a value
+enters."""
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -98,9 +99,9 @@ def test_from_chains_keeps_the_trajectories_that_have_a_chain():
 
 def test_each_planning_rule_is_checked_once_where_the_value_enters():
     bank, chain = PlanBank(ROWS, RETURNS), torch.zeros(2, 3)
-    with pytest.raises(TypeError, match="plan_bank must be a torchrl_lpt.planning.PlanBank, got a tuple: pass PlanBank"):
+    with pytest.raises(TypeError, match="plan_bank must be a torchrl_lpt.planning.PlanBank, got a tuple: pass"):
         PlanStart("posteriors", bank=(ROWS, RETURNS))
-    for kw, match in ((dict(init="noise", bank=bank), "^plan_bank choose among posteriors: they need plan_init='posteriors'"),
+    for kw, match in ((dict(init="noise", bank=bank), "^plan_bank choose among posteriors: they need plan_init="),
                       (dict(init="chain", chain=chain, k=4), "^plan_bank_k choose among posteriors"),
                       (dict(init="noise", start_k=2), "^plan_bank_start_k choose among posteriors"),
                       (dict(init="posteriors"), "plan_init='posteriors' needs plan_bank=PlanBank"),
@@ -109,13 +110,13 @@ def test_each_planning_rule_is_checked_once_where_the_value_enters():
                       (dict(bank=bank, start_k=-1), "plan_bank_start_k must be an int >= 0"),
                       (dict(bank=bank, start_k=1), r"the PlanBank needs first_obs \[M, obs_dim\]"),
                       (dict(init="chain"), r"plan_init='chain' needs init_chain \[\*latent_shape\]"),
-                      (dict(init="posteriors", bank=bank, chain=chain), "init_chain is the start of plan_init='chain' only"),
+                      (dict(init="posteriors", bank=bank, chain=chain), "init_chain is the start of plan_init='chain'"),
                       (dict(chain=chain * float("nan")), "init_chain holds non-finite values"),
                       (dict(init="bank"), "plan_init must be 'noise', 'chain' or 'posteriors', got 'bank'")):
         with pytest.raises(ValueError, match=match):
             PlanStart(**kw)
     check_bank_options("posteriors", k=3, start_k=2)  # the CLIs' explicit flags, by the same rule
-    with pytest.raises(ValueError, match=r"^plan_bank_k and plan_bank_start_k choose among posteriors.*got plan_init='chain'"):
+    with pytest.raises(ValueError, match=r"^plan_bank_k and plan_bank_start_k choose among posteriors.*'chain'"):
         check_bank_options("chain", k=3, start_k=2)
     # the fit to a model is checked where the start meets it (the actor, the diagnostics)
     with pytest.raises(ValueError, match=r"init_chain of shape \(2, 4\), got \(2, 3\)"):
@@ -126,8 +127,8 @@ def test_each_planning_rule_is_checked_once_where_the_value_enters():
 
 def test_the_target_is_resolved_and_checked_once():
     cfg = SimpleNamespace(env_target=7.0, name="p")
-    assert [resolve_target(t, cfg, {"return_max": 3.0}, (0.0, 9.0)) for t in (None, "env_target", "ref_max", "2.5", 4)] \
-        == [3.0, 7.0, 9.0, 2.5, 4.0]
+    targets = (None, "env_target", "ref_max", "2.5", 4)
+    assert [resolve_target(t, cfg, {"return_max": 3.0}, (0.0, 9.0)) for t in targets] == [3.0, 7.0, 9.0, 2.5, 4.0]
     with pytest.raises(ValueError, match=r"^target return: target return y must be finite, got \[nan\]"):
         resolve_target("nan", cfg, {"return_max": 3.0})
     with pytest.raises(ValueError, match="^LPTActor: y: target return y must be finite"):
