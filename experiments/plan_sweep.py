@@ -46,11 +46,8 @@ VARIANTS = {
     "v8_std_only": dict(PAPER, action_std=0.5),
     "v2_init_std": dict(latent_init="default", action_std=0.5),
     "v3_init_std_step": dict(latent_init="default", action_std=0.5, langevin_step_size=0.3, plan_step_size=0.3),
-    "v4_init_std_drop": dict(latent_init="default", action_std=0.5, action_token_dropout=0.5),
     "v5_init_std_k4": dict(latent_init="default", action_std=0.5, context_length=4),
     "v6_init_std_k1": dict(latent_init="default", action_std=0.5, context_length=1),
-    "v7_init_std_k4_step": dict(latent_init="default", action_std=0.5, context_length=4, langevin_step_size=0.3,
-                                plan_step_size=0.3, langevin_grad_clip=100.0),
 }
 
 

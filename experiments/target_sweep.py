@@ -2,6 +2,8 @@
 
     python experiments/target_sweep.py RUN/seed0/checkpoint.pt [--root DIR] [--targets 0 q0.9 data_max ref_max env_target]
     python experiments/target_sweep.py RUN/seed0/checkpoint.pt --policy dt [--dt-file RUN/seed0/dt.pt] [--targets ...]
+    python experiments/target_sweep.py RUN/seed0/checkpoint.pt plan_init=posteriors plan_bank_k=64 plan_bank_start_k=8 \
+        plan_langevin_steps=0      # key=value: how LPT plans (torchrl_lpt.config.PLANNING_FIELDS), as the example
 
 For one trained model (a checkpoint of ``examples/lpt_d4rl.py``) and each ``(y, w)``: the
 plans' predicted return ``r(U(z))`` and ``||z0||`` (64 plans, against the training
@@ -16,7 +18,6 @@ episode starts, so ``experiments/sweep_contrast.py`` can ask of DT what it asks 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import importlib.util
 import json
 from pathlib import Path
@@ -25,6 +26,7 @@ import torch
 
 from torchrl_lpt.baselines.dt import load_dt
 from torchrl_lpt.checkpoint import load_checkpoint
+from torchrl_lpt.config import PLANNING_FIELDS, apply_planning_overrides
 from torchrl_lpt.data import TrajectoryDataset
 from torchrl_lpt.eval import evaluate
 from torchrl_lpt.factory import make_actor, plan_starts, resolve_target, training_split
@@ -48,21 +50,11 @@ def main(argv=None):
                    help="lpt: the checkpoint's actor; dt: the run's saved DT baseline with its token at y")
     p.add_argument("--dt-file", default=None, help="--policy dt: the DT file (default dt.pt beside the checkpoint)")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--plan-init", choices=["chain", "noise", "posteriors"], default=None,
-                   help="default: the run's config (posteriors: the run's plan_bank, plan_bank_k)")
-    p.add_argument("--plan-bank-k", type=int, default=None,
-                   help="with --plan-init posteriors: training trajectories nearest y to draw from (default: the run's)")
-    p.add_argument("--plan-bank-start-k", type=int, default=None,
-                   help="with --plan-init posteriors: draw among the N of those whose start is nearest the episode's "
-                        "(default: the run's plan_bank_start_k; 0: the return alone)")
-    p.add_argument("--plan-step-size", type=float, default=None, help="planning Langevin step (default: the run's)")
-    p.add_argument("--plan-steps", type=int, default=None, help="planning Langevin steps (default: the run's; 0: the start is the plan)")
     p.add_argument("--out", default=None, help="write the rows as JSON here")
-    args = p.parse_args(argv)
-    if args.plan_step_size is not None and not args.plan_step_size > 0:
-        p.error(f"--plan-step-size must be > 0, got {args.plan_step_size}")
-    if args.plan_steps is not None and args.plan_steps < 0:
-        p.error(f"--plan-steps must be >= 0 (0: the start is the plan), got {args.plan_steps}")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="how LPT plans, as the example and the diagnostics take it (default: the run's config): "
+                        f"{', '.join(PLANNING_FIELDS)}")
+    args = p.parse_intermixed_args(argv)
     if args.episodes < 1:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     if not Path(args.checkpoint).is_file():
@@ -76,11 +68,8 @@ def main(argv=None):
             dt = load_dt(dt_file)
         except (FileNotFoundError, ValueError) as e:
             p.error(f"{e} (train one with examples/lpt_d4rl.py --baseline dt, or pass --dt-file)")
-        planning = [f for f, v in (("--plan-init", args.plan_init), ("--plan-step-size", args.plan_step_size),
-                                    ("--plan-steps", args.plan_steps), ("--plan-bank-k", args.plan_bank_k),
-                                    ("--plan-bank-start-k", args.plan_bank_start_k)) if v is not None]
-        if planning:
-            p.error(f"{', '.join(planning)} set how LPT plans; --policy dt plans nothing")
+        if args.overrides:
+            p.error(f"{' '.join(args.overrides)} set how LPT plans; --policy dt plans nothing")
     elif args.dt_file:
         p.error("--dt-file needs --policy dt")
     weights = [None] if dt is not None else (args.weights or [1.0, 3.0])
@@ -88,19 +77,9 @@ def main(argv=None):
     loss, cfg, state = load_checkpoint(args.checkpoint)
     loss.eval()
     try:
-        cfg = dataclasses.replace(cfg, plan_step_size=args.plan_step_size or cfg.plan_step_size,
-                                  plan_init=args.plan_init or cfg.plan_init,
-                                  plan_langevin_steps=(cfg.plan_langevin_steps if args.plan_steps is None
-                                                       else args.plan_steps),
-                                  plan_bank_k=cfg.plan_bank_k if args.plan_bank_k is None else args.plan_bank_k,
-                                  plan_bank_start_k=(cfg.plan_bank_start_k if args.plan_bank_start_k is None
-                                                     else args.plan_bank_start_k))
-    except ValueError as e:
-        p.error(str(e))
-    if cfg.plan_init != "posteriors" and dt is None and (args.plan_bank_k is not None
-                                                         or args.plan_bank_start_k is not None):
-        p.error(f"--plan-bank-k and --plan-bank-start-k choose among posteriors: they need --plan-init posteriors "
-                f"(the run plans from {cfg.plan_init!r})")
+        cfg = apply_planning_overrides(cfg, args.overrides)
+    except (KeyError, ValueError) as e:
+        p.error(e.args[0] if e.args else str(e))
     full = TrajectoryDataset.from_minari(state["spec"]["source"], root=args.root)
     train, _ = training_split(full, int(state["spec"]["n_traj"]), repr(state["spec"]["source"]))
     post_norm = float(state["chains"]["z0_chain"][state["chains"]["z0_chain_valid"]].flatten(1).norm(dim=1).mean())

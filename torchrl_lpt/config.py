@@ -21,36 +21,71 @@ import re
 import typing
 from dataclasses import dataclass, fields, replace
 
-__all__ = ["LPTConfig", "apply_overrides", "parse_value", "parse_overrides"]
+__all__ = ["LPTConfig", "PLANNING_FIELDS", "REMOVED", "apply_overrides", "apply_planning_overrides", "parse_value", "parse_overrides"]
 
 from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS  # noqa: E402  (one definition)
+
+
+# What each field is for (``ROLE`` in a field's metadata; ``--list-overrides`` and docs/model.md's option
+# table print it): "product" -- the recommended LPT and its training; "paper" -- kept so that the paper's
+# exact setting is one argument away (``get_preset(name, paper=True)``); "experimental" -- kept for study,
+# not part of the recommended LPT (docs/results.md says what each measured).
+PRODUCT, PAPER, EXPERIMENTAL = "product", "paper", "experimental"
+
+# Options that were removed: what a user who still passes one is told (LPTConfig(**kw), key=value overrides).
+REMOVED = {
+    "action_token_dropout": "hiding input action tokens in training made the plan carry more but the policy act "
+                            "worse (maze2d-umaze: score -6.1 against 16.9 without), and no result kept it",
+    "langevin_grad_clip": "no result used a per-chain gradient clip of the learning sampler; LPTLoss("
+                          "langevin_grad_clip=...) still takes one",
+}
+
+
+def _field(default, role: str = PRODUCT, experimental_values: tuple = ()):
+    """A dataclass field with its role; ``experimental_values``: values of a product field kept for study."""
+    return dataclasses.field(default=default, metadata={"role": role, "experimental_values": experimental_values})
+
+
+def removed_option_error(key: str, where: str) -> str:
+    """The message for a removed option ``key`` passed ``where`` (``"LPTConfig(...)"``, ``"override ..."``)."""
+    return (f"LPTConfig.{key} was removed in 0.1.x ({where}): {REMOVED[key]}. Drop it from the command or the "
+            "call (CHANGELOG.md, 'Removed: research options')")
 
 
 @dataclass
 class LPTConfig:
     """Everything that shapes an LPT run, model + learning + planning.
 
+    Every field is the recommended LPT's (product) unless marked *paper* (the paper's exact setting is one
+    argument away: :func:`~torchrl_lpt.presets.get_preset` ``(name, paper=True)``) or *experimental* (kept
+    for study, not part of the recommended LPT; grouped last). docs/model.md, "Options", has the table.
+
     Model (``p_beta``, ``U_alpha``, ``p_gamma``):
         n_layers, n_heads, hidden: Transformer size ("embedding dimension").
         context_length: ``K`` in steps.
         latent_tokens, latent_dim: ``z`` is ``[latent_tokens, latent_dim]``;
             ``latent_dim=None`` takes ``hidden`` (official: 4 tokens of the embedding size).
-        prior: ``"unet"`` | ``"mlp"`` | ``"identity"`` (the paper's "w/o UNet").
+        prior: ``"unet"`` | ``"mlp"`` | ``"identity"`` (the paper's "w/o UNet" ablation).
         unet_dim, unet_dim_mults: UNet-1D size (appendix: 16, (1, 2, 4, 8)).
         return_hidden, return_sigma: return head width and ``sigma`` (normalised units).
+        return_scale: the return head models ``(y - return_loc) / return_scale``; None (default): the
+            dataset's (the official LPT scale of its env family, 1000 for Gym-MuJoCo; data of no known family:
+            the returns' mean and standard deviation); a number: that scale. *Experimental* value ``"std"``:
+            the training returns' standard deviation at the dataset's ``return_loc`` (on maze2d-medium it made
+            the return head fit, error 5.3 -> 1.2, but did not raise the score, and made LPT-EI's planning
+            chain overshoot at the official step).
         dropout: Transformer dropout.
         max_timestep: timestep-embedding table size (official ``max_len``, the longest episode).
         action_bound: continuous actions are tanh-squashed into ``[-b, b]``; None: unbounded.
         action_std: ``sigma_a`` of the Gaussian action likelihood. Default 0.5 (paper: 1; official
             code: 0.71): near the residual action noise of the data, the maximum-likelihood choice.
-        latent_init: ``"default"`` (PyTorch's init, the default here) or ``"gpt"`` (N(0, 0.02), as every
-            other layer; the paper's code) for the ``z`` pathway of the generator (see
-            :class:`~torchrl_lpt.modules.TrajectoryGenerator`). With ``"gpt"`` and ``action_std=1`` the
-            generator learned to ignore ``z`` on maze2d-umaze (plan information gain +0.0003
-            nats/step against +0.23 with these defaults; docs/model.md, "Options that decide whether the plan is used").
-        action_token_dropout: probability of hiding an input action token in training (0: paper).
         attention: the generator's windowed self-attention kernel: ``"auto"`` (flex_attention on CUDA,
-            the blocked kernel on the CPU), ``"blocked"`` or ``"flex"`` (docs/scaling.md).
+            the blocked kernel on the CPU), ``"blocked"`` or ``"flex"`` (docs/scaling.md). Same values.
+        latent_init (*paper*): ``"default"`` (PyTorch's init, the default here) or ``"gpt"`` (N(0, 0.02), as
+            every other layer; the paper's code) for the ``z`` pathway of the generator (see
+            :class:`~torchrl_lpt.modules.TrajectoryGenerator`). With ``"gpt"`` and ``action_std=1`` the
+            generator learned to ignore ``z`` on maze2d-umaze (plan information gain +0.0003 nats/step
+            against +0.23 with these defaults; docs/model.md, "Options that decide whether the plan is used").
 
     Learning (Algorithm 1):
         lr, weight_decay: AdamW. batch_size: trajectories per batch.
@@ -60,86 +95,99 @@ class LPTConfig:
         return_weight: weight of ``loss_return`` (official ``reward_weight=0.25``).
         sampler: ``"length"`` (official ``sample_by_length``) or ``"uniform"``.
         langevin_steps, langevin_steps_persistent: ``N`` from noise / from a persistent chain.
-        langevin_step_size: ``s`` (see the module docstring). langevin_grad_clip: per-chain clip.
+        langevin_step_size: ``s`` (see the module docstring).
 
     Planning (Algorithm 2):
-        env_target: the official ``env_targets`` (data units), used with ``--target-return env_target``;
-            the default planning target is the dataset's best return (targets far above the data
-            throw the plan off the posteriors' manifold, docs/model.md).
-        return_scale: the return head models ``(y - return_loc) / return_scale``; None: the dataset's
-            (the official LPT scale of its env family, 1000 for Gym-MuJoCo); ``"std"``: the standard
-            deviation of the training returns, so that ``return_sigma`` is in units of the data's own
-            spread. The official scales were chosen for D4RL's returns; on data whose returns spread
-            much less (our generated hopper medium-replay: std 169) ``return_sigma=1`` at scale 1000 is
-            6 standard deviations and the return head ignores ``z`` (docs/results.md, "Hopper medium-replay").
         plan_langevin_steps, plan_step_size: the planning sampler (official: 20 steps). A return head that
-            is sharp in ``z`` (``return_scale="std"`` with a small ``return_sigma``) can make the official step
-            overshoot at ``w > 1``; a tenth of the step with ten times the steps is stable (docs/model.md).
-        plan_init: ``"chain"`` (start from the best training trajectory's chain, as the
-            official code), ``"noise"`` (as the paper's text) or ``"posteriors"`` (start from a
-            posterior of a training trajectory whose return is near the target, one drawn per plan
-            among the ``plan_bank_k`` nearest: plans on the posteriors' manifold, docs/model.md).
-        plan_bank: the posteriors of ``plan_init="posteriors"``: ``"fresh"`` (inferred with the final
-            model, 30 Langevin steps from noise, for the trajectories near the planning target) or
-            ``"chains"`` (the stored training chains; free, but they moved the behaviour less on
-            maze2d-umaze, docs/model.md).
-        plan_bank_k: how many training trajectories ``plan_init="posteriors"`` draws from.
-        plan_bank_start_k: 0 (default): that draw knows the target return only. ``N >= 1``: among the
-            ``plan_bank_k``, it is among the ``N`` whose first observation is nearest the episode's
-            (``p(z0 | y, s_0)``, beyond the paper; docs/model.md).
+            is sharp in ``z`` can make the official step overshoot at ``w > 1``; a tenth of the step with ten
+            times the steps is stable (docs/model.md).
+        plan_init: ``"chain"`` (default: start from the best training trajectory's chain, as the official
+            code) or ``"noise"`` (as the paper's text). *Experimental* value ``"posteriors"``: start from a
+            posterior of a training trajectory whose return is near the target (the fields of the
+            experimental section below; docs/results.md, "maze2d-umaze with plans drawn near the start").
         guidance_weight: ``w`` of plain LPT (1). guidance_weight_ei: ``w`` of LPT-EI.
         max_episode_steps: evaluation horizon; None: the env's own.
+        env_target (*paper*): the official ``env_targets`` (data units), used with ``--target-return
+            env_target``; the default planning target is the dataset's best return (targets far above the
+            data throw the plan off the posteriors' manifold, docs/model.md).
+
+    Experimental (kept for study; ``plan_init="posteriors"`` only; not the paper's planner):
+        plan_bank: the posteriors drawn from: ``"fresh"`` (inferred with the final model, 30 Langevin steps
+            from noise, for the trajectories near the planning target) or ``"chains"`` (the stored training
+            chains; free, but they moved the behaviour less on maze2d-umaze, docs/model.md).
+        plan_bank_k: how many training trajectories (nearest the target's return) the draw is among.
+        plan_bank_start_k: 0 (default): that draw knows the target return only. ``N >= 1``: among the
+            ``plan_bank_k``, it is among the ``N`` whose first observation is nearest the episode's
+            (``p(z0 | y, s_0)``, beyond the paper; docs/results.md, "maze2d-umaze with plans drawn near the
+            start").
+
+    Removed options (:data:`REMOVED`) are refused with the reason they were removed.
     """
 
     # model
-    n_layers: int = 3
-    n_heads: int = 1
-    hidden: int = 128
-    context_length: int = 32
-    latent_tokens: int = 4
-    latent_dim: int | None = None
-    prior: str = "unet"
-    unet_dim: int = 16
-    unet_dim_mults: tuple = (1, 2, 4, 8)
-    return_hidden: int = 128
-    return_sigma: float = 1.0
-    dropout: float = 0.1
-    max_timestep: int = 1000
-    action_bound: float | None = 1.0
-    # Not the paper's unit variance and N(0, 0.02) init: with those the generator ignored z on
+    n_layers: int = _field(3)
+    n_heads: int = _field(1)
+    hidden: int = _field(128)
+    context_length: int = _field(32)
+    latent_tokens: int = _field(4)
+    latent_dim: int | None = _field(None)
+    prior: str = _field("unet")
+    unet_dim: int = _field(16)
+    unet_dim_mults: tuple = _field((1, 2, 4, 8))
+    return_hidden: int = _field(128)
+    return_sigma: float = _field(1.0)
+    return_scale: float | str | None = _field(None, experimental_values=("std",))
+    dropout: float = _field(0.1)
+    max_timestep: int = _field(1000)
+    action_bound: float | None = _field(1.0)
+    # Not the paper's unit variance (nor, below, its N(0, 0.02) init): with those the generator ignored z on
     # maze2d-umaze (docs/model.md, "Options that decide whether the plan is used"); these two make it use z.
-    action_std: float = 0.5
-    latent_init: str = "default"
-    action_token_dropout: float = 0.0
-    attention: str = "auto"
+    action_std: float = _field(0.5)
+    attention: str = _field("auto")
+    latent_init: str = _field("default", PAPER)
     # learning
-    lr: float = 1e-4
-    weight_decay: float = 1e-4
-    batch_size: int = 500
-    train_steps: int = 20_000
-    warmup_ratio: float = 0.1
-    lr_decay: str = "linear"
-    grad_clip: float = 0.25
-    return_weight: float = 0.25
-    sampler: str = "length"
-    langevin_steps: int = 15
-    langevin_steps_persistent: int = 2
-    langevin_step_size: float = OFFICIAL_LANGEVIN_STEP
-    langevin_grad_clip: float | None = None
+    lr: float = _field(1e-4)
+    weight_decay: float = _field(1e-4)
+    batch_size: int = _field(500)
+    train_steps: int = _field(20_000)
+    warmup_ratio: float = _field(0.1)
+    lr_decay: str = _field("linear")
+    grad_clip: float = _field(0.25)
+    return_weight: float = _field(0.25)
+    sampler: str = _field("length")
+    langevin_steps: int = _field(15)
+    langevin_steps_persistent: int = _field(2)
+    langevin_step_size: float = _field(OFFICIAL_LANGEVIN_STEP)
     # planning
-    env_target: float | None = None
-    return_scale: float | str | None = None
-    plan_langevin_steps: int = PLAN_LANGEVIN_STEPS
-    plan_step_size: float = OFFICIAL_LANGEVIN_STEP
-    plan_init: str = "chain"
-    plan_bank: str = "fresh"
-    plan_bank_k: int = 16
-    plan_bank_start_k: int = 0
-    guidance_weight: float = 1.0
-    guidance_weight_ei: float = 3.0
-    max_episode_steps: int | None = None
+    plan_langevin_steps: int = _field(PLAN_LANGEVIN_STEPS)
+    plan_step_size: float = _field(OFFICIAL_LANGEVIN_STEP)
+    plan_init: str = _field("chain", experimental_values=("posteriors",))
+    guidance_weight: float = _field(1.0)
+    guidance_weight_ei: float = _field(3.0)
+    max_episode_steps: int | None = _field(None)
+    env_target: float | None = _field(None, PAPER)
+    # ---- experimental: kept for study, not the recommended LPT (plan_init="posteriors" only) ----
+    plan_bank: str = _field("fresh", EXPERIMENTAL)
+    plan_bank_k: int = _field(16, EXPERIMENTAL)
+    plan_bank_start_k: int = _field(0, EXPERIMENTAL)
     # bookkeeping
-    name: str = "custom"
+    name: str = _field("custom")
+
+    def __new__(cls, *args, **kwargs):
+        removed = sorted(set(kwargs) & set(REMOVED))
+        if removed:
+            raise TypeError(removed_option_error(removed[0], f"LPTConfig({removed[0]}=...)"))
+        return super().__new__(cls)
+
+    @staticmethod
+    def role(name: str) -> str:
+        """``"product"``, ``"paper"`` or ``"experimental"``: what the field ``name`` is for."""
+        return _FIELDS[name].metadata["role"]
+
+    @staticmethod
+    def experimental_values(name: str) -> tuple:
+        """The values of the field ``name`` that are kept for study (e.g. ``plan_init="posteriors"``)."""
+        return _FIELDS[name].metadata["experimental_values"]
 
     def __post_init__(self):
         self.validate()
@@ -183,7 +231,6 @@ class LPTConfig:
             ("return_weight", self.return_weight >= 0, ">= 0"),
             ("dropout", 0 <= self.dropout < 1, "in [0, 1)"),
             ("latent_init", self.latent_init in ("gpt", "default"), "'gpt' or 'default'"),
-            ("action_token_dropout", 0 <= self.action_token_dropout < 1, "in [0, 1)"),
             ("attention", self.attention in ("auto", "blocked", "flex"), "'auto', 'blocked' or 'flex'"),
             ("lr", self.lr > 0, "> 0"),
             ("weight_decay", self.weight_decay >= 0, ">= 0"),
@@ -221,16 +268,31 @@ class LPTConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "LPTConfig":
+        """The config of ``d`` (a checkpoint's ``config``): fields it lacks take their defaults, fields it has that
+        no longer exist (an older version's, :data:`REMOVED` ones included) are dropped."""
         known = {f.name for f in fields(cls)}
         d = {k: (tuple(v) if k == "unet_dim_mults" else v) for k, v in d.items() if k in known}
         return cls(**d)
 
 
+_FIELDS = {f.name: f for f in fields(LPTConfig)}
+
+# The fields that change how a trained model plans and is evaluated, not the model nor its training: what the
+# diagnostics and the studies, which start from a checkpoint, take as ``key=value`` overrides.
+PLANNING_FIELDS = ("plan_langevin_steps", "plan_step_size", "plan_init", "guidance_weight", "guidance_weight_ei",
+                   "max_episode_steps", "env_target", "plan_bank", "plan_bank_k", "plan_bank_start_k")
+
+
+def _check_keys(name: str, keys, known, item=lambda key: key) -> None:
+    for key in keys:
+        if name == "LPTConfig" and key in REMOVED:
+            raise KeyError(removed_option_error(key, f"override {item(key)!r}"))
+        if key not in known:
+            raise KeyError(f"unknown {name} field {key!r} in override {item(key)!r}; known fields: {sorted(known)}")
+
+
 def _replace_checked(cfg: LPTConfig, overrides: dict) -> LPTConfig:
-    known = {f.name for f in fields(LPTConfig)}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise KeyError(f"unknown LPTConfig field(s) {unknown}; known fields: {sorted(known)}")
+    _check_keys("LPTConfig", overrides, _FIELDS, lambda key: f"{key}={overrides[key]!r}")
     return replace(cfg, **overrides)
 
 
@@ -264,11 +326,12 @@ def parse_value(text: str, hint):
 
 def parse_overrides(cls, overrides) -> dict:
     """``["key=value", ...]`` (TorchRL sota-script style) -> ``{field: value}`` for the dataclass ``cls``,
-    each value parsed into its field's type. The one parser of the package: LPT's config and the baselines'.
+    each value parsed into its field's type. The one parser of the package: LPT's config and the baselines',
+    the example, the diagnostics and the studies under experiments/.
 
     Raises:
-        KeyError: an unknown field (the message lists the known ones). ValueError: an item without ``=``
-            or a value that does not parse.
+        KeyError: an unknown field (the message lists the known ones) or a removed one (:data:`REMOVED`: the
+            message says why). ValueError: an item without ``=`` or a value that does not parse.
     """
     name = cls.__name__
     hints = typing.get_type_hints(cls)
@@ -278,8 +341,7 @@ def parse_overrides(cls, overrides) -> dict:
         if "=" not in item:
             raise ValueError(f"{name} override {item!r} is not of the form key=value")
         key, text = (part.strip() for part in item.split("=", 1))
-        if key not in known:
-            raise KeyError(f"unknown {name} field {key!r} in override {item!r}; known fields: {sorted(known)}")
+        _check_keys(name, [key], known, lambda _: item)
         try:
             parsed[key] = parse_value(text, hints[key])
         except ValueError as err:
@@ -287,12 +349,38 @@ def parse_overrides(cls, overrides) -> dict:
     return parsed
 
 
-def apply_overrides(cfg: LPTConfig, overrides) -> LPTConfig:
+def apply_overrides(cfg: LPTConfig, overrides, *, only=None) -> LPTConfig:
     """Apply ``["key=value", ...]`` (or a dict of fields) to a config; returns a new config.
 
+    Keyword Args:
+        only: the fields that may be overridden (e.g. :data:`PLANNING_FIELDS` for a trained model's config);
+            None: every field.
+
     Raises:
-        KeyError: an unknown key. ValueError: a value that does not parse or is out of range.
+        KeyError: an unknown or removed key, or one outside ``only``. ValueError: a value that does not parse or
+            is out of range.
     """
-    if isinstance(overrides, dict):
-        return _replace_checked(cfg, overrides)
-    return _replace_checked(cfg, parse_overrides(LPTConfig, overrides))
+    parsed = dict(overrides) if isinstance(overrides, dict) else parse_overrides(LPTConfig, overrides)
+    if only is not None:
+        fixed = [k for k in parsed if k not in only]
+        if fixed:
+            raise KeyError(f"{fixed[0]!r} is set by the trained model (its checkpoint's config), not by an override "
+                           f"here; these keys can be overridden: {', '.join(only)}")
+    return _replace_checked(cfg, parsed)
+
+
+def apply_planning_overrides(cfg: LPTConfig, overrides) -> LPTConfig:
+    """``key=value`` overrides of how a trained model plans (:data:`PLANNING_FIELDS` only) on its checkpoint's
+    config: what ``python -m torchrl_lpt.diagnostics`` and the studies that start from a checkpoint take.
+
+    Raises:
+        KeyError: a key outside :data:`PLANNING_FIELDS`. ValueError: a bad value, or a ``plan_bank*`` key
+            while the plans do not start from the posteriors (``plan_init`` other than ``"posteriors"``).
+    """
+    parsed = dict(overrides) if isinstance(overrides, dict) else parse_overrides(LPTConfig, overrides)
+    cfg = apply_overrides(cfg, parsed, only=PLANNING_FIELDS)
+    bank = [k for k in parsed if k.startswith("plan_bank")]
+    if bank and cfg.plan_init != "posteriors":
+        raise ValueError(f"{bank[0]} chooses among posteriors: it needs plan_init=posteriors (the plans start "
+                         f"from {cfg.plan_init!r})")
+    return cfg

@@ -398,6 +398,8 @@ def plan_use_sentence(d: PlanDiagnostics) -> str:
 def main(argv=None) -> int:
     """``python -m torchrl_lpt.diagnostics CHECKPOINT [--dataset ID] [--heldout ID] [--root DIR] ...``: the figures
     ``examples/lpt_d4rl.py`` reported for the run (same split, weights, sampler and seed), or variations."""
+    from .config import PLANNING_FIELDS, apply_planning_overrides
+
     p = argparse.ArgumentParser(prog="python -m torchrl_lpt.diagnostics",
                                 description="Does a trained LPT use its plan z? The plan diagnostics of a run, as "
                                             "examples/lpt_d4rl.py reports them (docs/model.md).")
@@ -412,34 +414,15 @@ def main(argv=None) -> int:
                    help="plan with this w alone (default: the checkpoint's guidance_weight, reported, and "
                         "guidance_weight_ei, as the run did)")
     p.add_argument("--seed", type=int, default=None, help="seed of the diagnostics' draws (default: the run's)")
-    p.add_argument("--plan-init", choices=("chain", "noise", "posteriors"), default=None,
-                   help="start of the planning chain: the best training trajectory's chain, noise, or a posterior of "
-                        "a training trajectory whose return is near the target (default: the checkpoint's plan_init)")
-    p.add_argument("--plan-bank", choices=("fresh", "chains"), default=None,
-                   help="with --plan-init posteriors: fresh posteriors of the trajectories near the target, or their "
-                        "stored chains (default: the checkpoint's plan_bank)")
-    p.add_argument("--plan-bank-k", type=int, default=None,
-                   help="with --plan-init posteriors: training trajectories nearest the target to draw from "
-                        "(default: the checkpoint's plan_bank_k)")
-    p.add_argument("--plan-bank-start-k", type=int, default=None,
-                   help="with --plan-init posteriors: draw among the N of those whose start is nearest the "
-                        "trajectory's own (default: the checkpoint's plan_bank_start_k; 0: the return alone)")
-    p.add_argument("--plan-steps", type=int, default=None,
-                   help="planning Langevin steps (default: the checkpoint's plan_langevin_steps); 0 with "
-                        "--plan-init chain scores the best training trajectory's own chain")
-    p.add_argument("--plan-step-size", type=float, default=None,
-                   help="planning Langevin step (default: the checkpoint's plan_step_size)")
     p.add_argument("--n-traj", type=int, default=128, help="trajectories to diagnose (default 128, as the run)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON (those of the first weight)")
-    args = p.parse_args(argv)
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="how the plans are made, as examples/lpt_d4rl.py takes it (default: the checkpoint's config): "
+                        f"{', '.join(PLANNING_FIELDS)}; e.g. plan_init=chain plan_langevin_steps=0 scores the best "
+                        "training trajectory's own chain")
+    args = p.parse_intermixed_args(argv)  # key=value before or after the flags
     if args.n_traj < 2:
         p.error(f"--n-traj must be >= 2, got {args.n_traj}")
-    if args.plan_steps is not None and args.plan_steps < 0:
-        p.error(f"--plan-steps must be >= 0, got {args.plan_steps}")
-    if args.plan_step_size is not None and not (math.isfinite(args.plan_step_size) and args.plan_step_size > 0):
-        p.error(f"--plan-step-size must be a finite number > 0, got {args.plan_step_size}")
-    from dataclasses import replace
-
     from .checkpoint import load_checkpoint
     from .data import TrajectoryDataset
     from .factory import plan_starts, resolve_target, training_split
@@ -447,6 +430,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     try:
         loss, cfg, state = load_checkpoint(args.checkpoint)
+        cfg = apply_planning_overrides(cfg, args.overrides)  # before any data is read
         dataset_id = args.dataset or state["spec"].get("source")
         print(f"reading {dataset_id} ...", file=sys.stderr, flush=True)
         dataset = TrajectoryDataset.from_minari(dataset_id, root=args.root)
@@ -462,20 +446,12 @@ def main(argv=None) -> int:
             where = f"training trajectories of {dataset_id} (the run held none out)"
         target = resolve_target(args.target_return, cfg, {"return_max": float(dataset.returns.max())},
                                 dataset.ref_scores)
-        cfg = replace(cfg, plan_init=args.plan_init or cfg.plan_init, plan_bank=args.plan_bank or cfg.plan_bank,
-                      plan_bank_k=cfg.plan_bank_k if args.plan_bank_k is None else args.plan_bank_k,
-                      plan_bank_start_k=(cfg.plan_bank_start_k if args.plan_bank_start_k is None
-                                         else args.plan_bank_start_k))
-        if cfg.plan_init != "posteriors" and (args.plan_bank_k is not None or args.plan_bank_start_k is not None):
-            raise ValueError(f"--plan-bank-k and --plan-bank-start-k choose among posteriors: they need "
-                             f"--plan-init posteriors (the plans start from {cfg.plan_init!r})")
         seed = int(state.get("extra", {}).get("seed", 0)) if args.seed is None else args.seed
         starts = plan_starts(cfg, state["chains"], dataset.returns, loss=loss.eval(), dataset=dataset, targets=[target])
         print(f"plan diagnostics on {where} (a minute or two on a CPU) ...", file=sys.stderr, flush=True)
         d = diagnose_run(loss, cfg, dataset, target_return=target, starts=starts, heldout=heldout, seed=seed,
                          guidance_weights=None if args.guidance_weight is None else (args.guidance_weight,),
-                         n_traj=args.n_traj, plan_steps=args.plan_steps, plan_step_size=args.plan_step_size,
-                         progress=True)[0]
+                         n_traj=args.n_traj, progress=True)[0]
     except (FileNotFoundError, KeyError, ValueError) as err:
         print(f"error: {err.args[0] if err.args else err}", file=sys.stderr)
         return 2

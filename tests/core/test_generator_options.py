@@ -66,5 +66,6 @@ def test_action_token_dropout_hides_actions_in_training_only():
 def test_bad_options_are_named(kw, match):
     with pytest.raises(ValueError, match=match):
         gen(**kw)
-    with pytest.raises(ValueError, match=match):
+    # action_token_dropout is a module option kept for study, no longer a config field
+    with pytest.raises(TypeError if "action_token_dropout" in kw else ValueError, match=match):
         LPTConfig(**kw)

@@ -149,19 +149,21 @@ def test_diagnostics_cli_plans_from_the_chain_or_from_noise(smoke, capsys):
     ckpt = [str(out / "seed0" / "checkpoint.pt"), "--root", str(root), "--n-traj", "4", "--json"]
     figures = {}
     for init in ("chain", "noise"):
-        assert diagnose(ckpt + ["--plan-init", init]) == 0
+        assert diagnose(ckpt + [f"plan_init={init}"]) == 0
         figures[init] = json.loads(capsys.readouterr().out)
     # the posterior figures are drawn before the plan and agree; the plans start elsewhere and do not
     assert figures["chain"]["info_gain"] == figures["noise"]["info_gain"]
     assert figures["chain"]["plan_z0_norm"] != figures["noise"]["plan_z0_norm"]
-    with pytest.raises(SystemExit):
-        diagnose(ckpt + ["--plan-init", "best"])
-    assert "invalid choice: 'best'" in capsys.readouterr().err
+    assert diagnose(ckpt + ["plan_init=best"]) == 2
+    assert "LPTConfig.plan_init='best' is invalid" in capsys.readouterr().err
+    # the trained model's fields are the checkpoint's: only how it plans is overridden
+    assert diagnose(ckpt + ["hidden=8"]) == 2
+    assert "'hidden' is set by the trained model" in capsys.readouterr().err
 
 
 def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, tmp_path, monkeypatch, capsys):
     """``plan_init=posteriors``: the example hands the actors a bank of posteriors of the trajectories near the
-    target; the diagnostics CLI's ``--plan-init posteriors --plan-bank chains`` with no step plans a stored chain
+    target; the diagnostics CLI's ``plan_init=posteriors plan_bank=chains`` with no step plans a stored chain
     of a trajectory near the target."""
     from torchrl_lpt.data import TrajectoryDataset
     from torchrl_lpt.diagnostics import main as diagnose
@@ -174,23 +176,22 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
                               int(state["spec"]["n_traj"]))
     bank = chain_bank(state["chains"], train.returns)
     k = state["config"]["plan_bank_k"]
-    assert diagnose([str(path), "--root", str(root), "--n-traj", "4", "--json", "--plan-init", "posteriors",
-                     "--plan-bank", "chains", "--plan-steps", "0"]) == 0
+    assert diagnose([str(path), "--root", str(root), "--n-traj", "4", "--json", "plan_init=posteriors",
+                     "plan_bank=chains", "plan_langevin_steps=0"]) == 0
     figures = json.loads(capsys.readouterr().out)
     nearest = torch.argsort((bank[1] - figures["target_return"]).abs())[:k]
     norms = bank[0][nearest].flatten(1).norm(dim=-1)
     assert float(norms.min()) - 1e-4 <= figures["plan_z0_norm"] <= float(norms.max()) + 1e-4
-    with pytest.raises(SystemExit):
-        diagnose([str(path), "--root", str(root), "--plan-init", "posteriors", "--plan-bank", "stored"])
-    assert "invalid choice: 'stored'" in capsys.readouterr().err
-    # --plan-bank-start-k 1, no step: each top trajectory's plan is one of the k stored chains nearest the target
-    assert diagnose([str(path), "--root", str(root), "--n-traj", "4", "--json", "--plan-init", "posteriors",
-                     "--plan-bank", "chains", "--plan-bank-k", "2", "--plan-bank-start-k", "1", "--plan-steps", "0"]) == 0
+    assert diagnose([str(path), "--root", str(root), "plan_init=posteriors", "plan_bank=stored"]) == 2
+    assert "LPTConfig.plan_bank='stored' is invalid" in capsys.readouterr().err
+    # plan_bank_start_k=1, no step: each top trajectory's plan is one of the k stored chains nearest the target
+    assert diagnose([str(path), "--root", str(root), "--n-traj", "4", "--json", "plan_init=posteriors",
+                     "plan_bank=chains", "plan_bank_k=2", "plan_bank_start_k=1", "plan_langevin_steps=0"]) == 0
     near = json.loads(capsys.readouterr().out)
     two = bank[0][torch.argsort((bank[1] - near["target_return"]).abs())[:2]].flatten(1).norm(dim=-1)
     assert float(two.min()) - 1e-4 <= near["plan_z0_norm"] <= float(two.max()) + 1e-4
-    assert diagnose([str(path), "--root", str(root), "--plan-init", "chain", "--plan-bank-start-k", "1"]) == 2
-    assert "need --plan-init posteriors" in capsys.readouterr().err
+    assert diagnose([str(path), "--root", str(root), "plan_init=chain", "plan_bank_start_k=1"]) == 2
+    assert "needs plan_init=posteriors" in capsys.readouterr().err
     # the example, trained with plan_init=posteriors: the actors get a bank of the trajectories near the target
     made = []
     from torchrl_lpt import diagnostics as diagnostics_module, factory
@@ -254,9 +255,9 @@ def test_diagnostics_cli_sets_the_planning_sampler(smoke, capsys):
 
     root, out, _ = smoke
     path = out / "seed0" / "checkpoint.pt"
-    ckpt = [str(path), "--root", str(root), "--n-traj", "4", "--json", "--plan-init", "chain"]
+    ckpt = [str(path), "--root", str(root), "--n-traj", "4", "--json", "plan_init=chain"]
     # no Langevin step from the chain: the plan is the best training trajectory's stored chain itself
-    assert diagnose(ckpt + ["--plan-steps", "0"]) == 0
+    assert diagnose(ckpt + ["plan_langevin_steps=0"]) == 0
     still = json.loads(capsys.readouterr().out)
     state = safe_load(path)
     data = TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root))
@@ -266,14 +267,13 @@ def test_diagnostics_cli_sets_the_planning_sampler(smoke, capsys):
     # the step size reaches the sampler (another plan) and nothing else (the same posterior figures)
     figures = {}
     for size in (None, "0.0045"):
-        assert diagnose(ckpt + (["--plan-step-size", size] if size else [])) == 0
+        assert diagnose(ckpt + ([f"plan_step_size={size}"] if size else [])) == 0
         figures[size] = json.loads(capsys.readouterr().out)
     assert len({still["plan_z0_norm"], figures[None]["plan_z0_norm"], figures["0.0045"]["plan_z0_norm"]}) == 3
     assert still["info_gain"] == figures[None]["info_gain"] == figures["0.0045"]["info_gain"]
-    for bad, msg in ((["--plan-steps", "-1"], "--plan-steps must be >= 0"),
-                     (["--plan-step-size", "0"], "--plan-step-size must be a finite number > 0")):
-        with pytest.raises(SystemExit):
-            diagnose(ckpt + bad)
+    for bad, msg in ((["plan_langevin_steps=-1"], "LPTConfig.plan_langevin_steps=-1 is invalid: expected >= 0"),
+                     (["plan_step_size=0"], "LPTConfig.plan_step_size=0.0 is invalid: expected > 0")):
+        assert diagnose(ckpt + bad) == 2
         assert msg in capsys.readouterr().err
 
 
@@ -282,11 +282,11 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
     root, out, _ = smoke
     ckpt = [str(out / "seed0" / "checkpoint.pt"), "--root", str(root)]
     with pytest.raises(SystemExit):
-        sweep.main(ckpt + ["--plan-steps", "-1"])
-    assert "--plan-steps must be >= 0" in capsys.readouterr().err
+        sweep.main(ckpt + ["plan_langevin_steps=-1"])
+    assert "LPTConfig.plan_langevin_steps=-1 is invalid" in capsys.readouterr().err
     # 0 steps from the chain: every plan is the best training trajectory's chain, whatever the target
-    sweep.main(ckpt + ["--targets", "0", "data_max", "--weights", "1", "--episodes", "2", "--plan-steps", "0",
-                       "--plan-init", "chain", "--out", str(tmp_path / "still.json")])
+    sweep.main(ckpt + ["--targets", "0", "data_max", "--weights", "1", "--episodes", "2", "plan_langevin_steps=0",
+                       "plan_init=chain", "--out", str(tmp_path / "still.json")])
     still = json.loads((tmp_path / "still.json").read_text())
     assert still["plan_langevin_steps"] == 0
     assert still["rows"][0]["plan_z0_norm"] == still["rows"][1]["plan_z0_norm"]
@@ -302,13 +302,13 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
         assert r["success"] == pytest.approx(sum(r["successes"]) / 2)
         assert abs(r["return_mean"] - sum(r["returns"]) / 2) < 1e-6
     assert state["step"] == 4  # the sweep only reads the checkpoint
-    # --plan-init posteriors, 0 steps: each plan is a fresh posterior of a trajectory near its target
+    # plan_init=posteriors, 0 steps: each plan is a fresh posterior of a trajectory near its target
     from torchrl_lpt.checkpoint import load_checkpoint
     from torchrl_lpt.data import TrajectoryDataset
     from torchrl_lpt.factory import posterior_bank, training_split
 
-    sweep.main(ckpt + ["--targets", "data_max", "--weights", "1", "--episodes", "2", "--plan-steps", "0",
-                       "--plan-init", "posteriors", "--out", str(tmp_path / "post.json")])
+    sweep.main(ckpt + ["--targets", "data_max", "--weights", "1", "--episodes", "2", "plan_langevin_steps=0",
+                       "plan_init=posteriors", "--out", str(tmp_path / "post.json")])
     row = json.loads((tmp_path / "post.json").read_text())["rows"][0]
     loss, cfg, _ = load_checkpoint(out / "seed0" / "checkpoint.pt")
     train, _ = training_split(TrajectoryDataset.from_minari(state["spec"]["source"], root=str(root)),
@@ -327,15 +327,16 @@ def test_target_sweep_plans_for_each_target_and_keeps_each_episode(smoke, tmp_pa
     z0, _ = actor.plan(64)
     assert all(any(torch.equal(p, b) for b in bank[0]) for p in z0)
     assert row["plan_z0_norm"] == pytest.approx(float(z0.flatten(1).norm(dim=1).mean()), rel=1e-6)
-    # --plan-bank-start-k 1: each episode plays the posterior of the trajectory, among the k nearest y, that started
+    # plan_bank_start_k=1: each episode plays the posterior of the trajectory, among the k nearest y, that started
     # nearest its own start (the bank's first observations travel with it)
-    sweep.main(ckpt + ["--targets", "data_max", "--weights", "1", "--episodes", "2", "--plan-steps", "0",
-                       "--plan-init", "posteriors", "--plan-bank-k", "3", "--plan-bank-start-k", "1",
+    sweep.main(ckpt + ["--targets", "data_max", "--weights", "1", "--episodes", "2", "plan_langevin_steps=0",
+                       "plan_init=posteriors", "plan_bank_k=3", "plan_bank_start_k=1",
                        "--out", str(tmp_path / "near.json")])
     near = json.loads((tmp_path / "near.json").read_text())
     assert (near["plan_init"], near["plan_bank_k"], near["plan_bank_start_k"]) == ("posteriors", 3, 1)
-    for bad, msg in ((["--plan-bank-start-k", "-1"], "plan_bank_start_k=-1 is invalid"),
-                     (["--plan-init", "chain", "--plan-bank-start-k", "2"], "need --plan-init posteriors")):
+    for bad, msg in ((["plan_bank_start_k=-1"], "plan_bank_start_k=-1 is invalid"),
+                     (["plan_init=chain", "plan_bank_start_k=2"], "needs plan_init=posteriors"),
+                     (["n_layers=2"], "'n_layers' is set by the trained model")):
         with pytest.raises(SystemExit):
             sweep.main(ckpt + ["--episodes", "1"] + bad)
         assert msg in capsys.readouterr().err
@@ -347,7 +348,7 @@ def test_target_sweep_plays_the_saved_dt_with_its_token_at_each_target(smoke, tm
     root, out, _ = smoke
     ckpt = [str(out / "seed0" / "checkpoint.pt"), "--root", str(root)]
     for extra, expected in ((["--weights", "1"], "--policy dt has none"),
-                            (["--plan-steps", "3"], "--plan-steps set how LPT plans"),
+                            (["plan_langevin_steps=3"], "plan_langevin_steps=3 set how LPT plans"),
                             (["--dt-file", str(tmp_path / "x.pt")], "no DT baseline file"),
                             (["--targets", "0", "q1.5"], "--targets q1.5: a quantile target qF needs F in [0, 1]")):
         with pytest.raises(SystemExit):
@@ -642,12 +643,12 @@ def test_posterior_plans_play_the_posteriors_of_the_trajectories_nearest_each_ta
 
     root, out, _ = smoke
     path = out / "seed0" / "checkpoint.pt"
-    for bad, msg in ((["--k", "0"], "--k must be >= 1"), (["--k", "100000"], "is more than the"),
+    for bad, msg in ((["plan_bank_k=0"], "plan_bank_k=0 is invalid"), (["plan_bank_k=100000"], "is more than the"),
                      (["--targets", "q2"], "--targets q2")):
         with pytest.raises(SystemExit):
             plans.main([str(path), "--root", str(root), "--episodes", "2"] + bad)
         assert msg in capsys.readouterr().err
-    plans.main([str(path), "--root", str(root), "--targets", "0", "data_max", "--k", "3", "--episodes", "2",
+    plans.main([str(path), "--root", str(root), "--targets", "0", "data_max", "plan_bank_k=3", "--episodes", "2",
                 "--out", str(tmp_path / "post.json")])
     rows = json.loads((tmp_path / "post.json").read_text())["rows"]
     loss, cfg, state = load_checkpoint(path)
@@ -664,21 +665,21 @@ def test_posterior_plans_play_the_posteriors_of_the_trajectories_nearest_each_ta
     # the fresh bank: posteriors of those k trajectories (30 steps from noise, the final model)
     bank, bank_returns = plans.posterior_bank(loss.eval(), train, float(max(returns)), 3)
     assert bank.shape == (3, *loss.latent_shape) and sorted(bank_returns.tolist()) == pytest.approx(returns[-3:])
-    # --bank chains: the product's plan_init='posteriors' (the stored chains), the same nearest returns
-    plans.main([str(path), "--root", str(root), "--targets", "data_max", "--k", "3", "--episodes", "2",
-                "--bank", "chains", "--plan-steps", "2", "--out", str(tmp_path / "chains.json")])
+    # plan_bank=chains: the product's plan_init='posteriors' (the stored chains), the same nearest returns
+    plans.main([str(path), "--root", str(root), "--targets", "data_max", "plan_bank_k=3", "--episodes", "2",
+                "plan_bank=chains", "plan_langevin_steps=2", "--out", str(tmp_path / "chains.json")])
     stored = json.loads((tmp_path / "chains.json").read_text())
     assert stored["bank"] == "chains" and stored["plan_steps"] == 2
     valid = state["chains"]["z0_chain_valid"].bool()
     top3 = sorted(train.returns[valid].float().tolist())[-3:]
     assert sorted(stored["rows"][0]["bank_returns"]) == pytest.approx(top3)
     with pytest.raises(SystemExit):
-        plans.main([str(path), "--root", str(root), "--plan-steps", "-1"])
-    assert "--plan-steps must be >= 0" in capsys.readouterr().err
-    # --near-start: the product's plan_bank_start_k (the actor's tests check the draw)
-    plans.main([str(path), "--root", str(root), "--targets", "data_max", "--k", "3", "--near-start", "2",
+        plans.main([str(path), "--root", str(root), "plan_langevin_steps=-1"])
+    assert "plan_langevin_steps=-1 is invalid" in capsys.readouterr().err
+    # plan_bank_start_k: the product's plan_bank_start_k (the actor's tests check the draw)
+    plans.main([str(path), "--root", str(root), "--targets", "data_max", "plan_bank_k=3", "plan_bank_start_k=2",
                 "--episodes", "2", "--out", str(tmp_path / "near.json")])
     assert json.loads((tmp_path / "near.json").read_text())["near_start"] == 2
     with pytest.raises(SystemExit):
-        plans.main([str(path), "--root", str(root), "--near-start", "2", "--bank", "chains"])
-    assert "--near-start must be >= 1, with --bank fresh" in capsys.readouterr().err
+        plans.main([str(path), "--root", str(root), "plan_bank_start_k=2", "plan_bank=chains"])
+    assert "plan_bank_start_k=2 needs plan_bank=fresh" in capsys.readouterr().err

@@ -225,7 +225,8 @@ class TrajectoryGenerator(nn.Module):
         action_dim: size of the continuous action, or number of discrete actions.
 
     Keyword Args:
-        latent_shape: shape of ``z`` ``(n_latent_tokens, latent_dim)``.
+        latent_shape: shape of ``z`` ``(n_latent_tokens, latent_dim)``; default ``(4, 128)``, as
+            :class:`~torchrl_lpt.config.LPTConfig` (4 tokens of the embedding size, the official code's).
         context_length: ``K``, the finite context in steps (>= 1).
         hidden: embedding size. n_layers, n_heads: Transformer size.
         discrete: categorical action head over one-hot actions instead of a
@@ -253,7 +254,9 @@ class TrajectoryGenerator(nn.Module):
             token is replaced by its timestep embedding alone (the action is hidden),
             independently per step. The past actions are what lets a strong
             autoregressive decoder predict the next action without the plan; hiding some
-            makes ``z`` carry more. 0 (default) is the paper's model.
+            makes ``z`` carry more. 0 (default) is the paper's model. *Experimental*: a module option
+            kept for study, not an :class:`~torchrl_lpt.config.LPTConfig` field (on maze2d-umaze 0.5 made
+            the plan carry more and the policy act worse).
         attention: the windowed self-attention's kernel. ``"auto"`` (default): ``flex_attention``
             (compiled, block-sparse) on CUDA, the blocked kernel of :mod:`.attention` on the CPU;
             ``"blocked"`` / ``"flex"``: that one everywhere (flex has no CPU backward in torch 2.13).
@@ -265,7 +268,7 @@ class TrajectoryGenerator(nn.Module):
         obs_dim: int,
         action_dim: int,
         *,
-        latent_shape: Sequence[int] = (4, 32),
+        latent_shape: Sequence[int] = (4, 128),
         context_length: int = 32,
         hidden: int = 128,
         n_layers: int = 3,
