@@ -62,8 +62,8 @@ SMALL = dict(hidden=64, n_heads=4, latent_dim=16, batch_size=16, langevin_steps=
 SMALL_DT = dict(hidden=64, n_layers=2, n_heads=1, batch_size=64, train_steps=600)
 # The small profile's generator is never shallower than its DT baseline, so that the two are compared
 # at one depth; with the paper's one layer (maze2d-umaze) LPT scored below the same model with two on
-# both U-mazes, 5 + 5 seeds (docs/results.md, "maze2d-umaze" and "The stitching probe"; the study is in
-# experiments/LOG.md, "A second generator layer, confirmed", which also says what the layer costs the plan). `n_layers=1` restores the paper's depth.
+# both U-mazes, 5 + 5 seeds (docs/results.md, "maze2d-umaze" and "The stitching probe", seeds 5-9 confirming
+# the choice made on 0-4). `n_layers=1` restores the paper's depth.
 SMALL_MIN_LAYERS = SMALL_DT["n_layers"]
 # Baselines on the same trajectories (torchrl_lpt.baselines; docs/baselines.md): --baseline NAME ->
 # (table label, module, config-override prefix, small-profile config, DT conditioning).
@@ -292,6 +292,14 @@ def prepare_run_folder(out: Path, args) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
+def lpt_override_line(cfg, name: str) -> str:
+    """``  name=value``, with what the field is for where it is not plainly the recommended LPT's."""
+    role, note = cfg.role(name), cfg.note(name)
+    if cfg.experimental_values(name):
+        role = "experimental value"
+    return f"  {name}={getattr(cfg, name)!r}" + (f"  # {role}: {note}" if note else "")
+
+
 def list_overrides(args) -> str:
     """Every ``key=value`` override with its value for this dataset and profile (``--list-overrides``)."""
     import dataclasses
@@ -299,7 +307,9 @@ def list_overrides(args) -> str:
     env_spec, _ = dataset_env_spec(args)
     cfg, baseline_cfgs = make_config(args, args.dataset, env_spec)
     lines = [f"LPT config (preset {cfg.name}, --profile {args.profile}, with your overrides): key=value"]
-    lines += [f"  {f.name}={getattr(cfg, f.name)!r}" for f in dataclasses.fields(cfg)]
+    lines += [lpt_override_line(cfg, f.name) for f in dataclasses.fields(cfg) if cfg.role(f.name) != "experimental"]
+    lines += ["", "experimental, kept for study (not the recommended LPT; docs/model.md, 'Options'): key=value"]
+    lines += [lpt_override_line(cfg, f.name) for f in dataclasses.fields(cfg) if cfg.role(f.name) == "experimental"]
     for name, bcfg in baseline_cfgs.items():
         prefix = BASELINES[name][2]
         lines += ["", f"--baseline {name}: {prefix}key=value"]

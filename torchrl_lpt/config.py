@@ -41,9 +41,11 @@ REMOVED = {
 }
 
 
-def _field(default, role: str = PRODUCT, experimental_values: tuple = ()):
-    """A dataclass field with its role; ``experimental_values``: values of a product field kept for study."""
-    return dataclasses.field(default=default, metadata={"role": role, "experimental_values": experimental_values})
+def _field(default, role: str = PRODUCT, note: str = "", experimental_values: tuple = ()):
+    """A dataclass field with its role and a one-line ``note`` on it (``--list-overrides`` prints both);
+    ``experimental_values``: values of a product field that are kept for study."""
+    return dataclasses.field(default=default, metadata={"role": role, "note": note,
+                                                        "experimental_values": experimental_values})
 
 
 def removed_option_error(key: str, where: str) -> str:
@@ -136,7 +138,8 @@ class LPTConfig:
     unet_dim_mults: tuple = _field((1, 2, 4, 8))
     return_hidden: int = _field(128)
     return_sigma: float = _field(1.0)
-    return_scale: float | str | None = _field(None, experimental_values=("std",))
+    return_scale: float | str | None = _field(None, note="'std': the training returns' standard deviation",
+                                              experimental_values=("std",))
     dropout: float = _field(0.1)
     max_timestep: int = _field(1000)
     action_bound: float | None = _field(1.0)
@@ -144,7 +147,7 @@ class LPTConfig:
     # maze2d-umaze (docs/model.md, "Options that decide whether the plan is used"); these two make it use z.
     action_std: float = _field(0.5)
     attention: str = _field("auto")
-    latent_init: str = _field("default", PAPER)
+    latent_init: str = _field("default", PAPER, "the paper's code: 'gpt' (get_preset(NAME, paper=True))")
     # learning
     lr: float = _field(1e-4)
     weight_decay: float = _field(1e-4)
@@ -161,15 +164,16 @@ class LPTConfig:
     # planning
     plan_langevin_steps: int = _field(PLAN_LANGEVIN_STEPS)
     plan_step_size: float = _field(OFFICIAL_LANGEVIN_STEP)
-    plan_init: str = _field("chain", experimental_values=("posteriors",))
+    plan_init: str = _field("chain", note="'posteriors': plans drawn from the posteriors near the target",
+                            experimental_values=("posteriors",))
     guidance_weight: float = _field(1.0)
     guidance_weight_ei: float = _field(3.0)
     max_episode_steps: int | None = _field(None)
-    env_target: float | None = _field(None, PAPER)
+    env_target: float | None = _field(None, PAPER, "the official target y, planned for with --target-return env_target")
     # ---- experimental: kept for study, not the recommended LPT (plan_init="posteriors" only) ----
-    plan_bank: str = _field("fresh", EXPERIMENTAL)
-    plan_bank_k: int = _field(16, EXPERIMENTAL)
-    plan_bank_start_k: int = _field(0, EXPERIMENTAL)
+    plan_bank: str = _field("fresh", EXPERIMENTAL, "with plan_init='posteriors'")
+    plan_bank_k: int = _field(16, EXPERIMENTAL, "with plan_init='posteriors'")
+    plan_bank_start_k: int = _field(0, EXPERIMENTAL, "with plan_init='posteriors'; beyond the paper")
     # bookkeeping
     name: str = _field("custom")
 
@@ -183,6 +187,11 @@ class LPTConfig:
     def role(name: str) -> str:
         """``"product"``, ``"paper"`` or ``"experimental"``: what the field ``name`` is for."""
         return _FIELDS[name].metadata["role"]
+
+    @staticmethod
+    def note(name: str) -> str:
+        """A one-line note on the field ``name`` where it is not plainly the recommended LPT's ('' otherwise)."""
+        return _FIELDS[name].metadata["note"]
 
     @staticmethod
     def experimental_values(name: str) -> tuple:
