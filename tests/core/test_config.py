@@ -148,3 +148,69 @@ def test_lpt_ei_is_its_own_planner_only_where_the_guidance_weight_can_act():
     bank = LPTConfig(plan_init="posteriors", plan_bank_k=64, plan_bank_start_k=8, plan_langevin_steps=0).planner
     assert "64 training trajectories" in bank and "8 of them that started nearest" in bank
     assert "no Langevin steps" in bank
+
+
+def test_a_removed_option_is_refused_with_its_reason_as_a_kwarg_and_as_an_override():
+    from dataclasses import replace
+
+    from torchrl_lpt.config import REMOVED, LPTConfig
+
+    for key in REMOVED:
+        for make in (lambda: LPTConfig(**{key: 0.5}), lambda: replace(LPTConfig(), **{key: 0.5}),
+                     lambda: get_preset("hopper", **{key: 0.5})):
+            with pytest.raises((TypeError, KeyError), match=f"LPTConfig.{key} was removed"):
+                make()
+        with pytest.raises(KeyError, match=f"LPTConfig.{key} was removed .*override '{key}=0.5'"):
+            apply_overrides(LPTConfig(), [f"{key}=0.5"])
+        # an older checkpoint's config that still has the key loads (the key is dropped)
+        assert LPTConfig.from_dict({**LPTConfig().to_dict(), key: 0.0}) == LPTConfig()
+
+
+def test_every_field_has_a_role_and_the_experimental_ones_are_grouped_last():
+    from dataclasses import fields
+
+    from torchrl_lpt.config import LPTConfig
+
+    roles = [LPTConfig.role(f.name) for f in fields(LPTConfig)]
+    assert set(roles) == {"product", "paper", "experimental"}
+    experimental = [f.name for f in fields(LPTConfig) if LPTConfig.role(f.name) == "experimental"]
+    assert experimental == ["plan_bank", "plan_bank_k", "plan_bank_start_k"]
+    first = roles.index("experimental")
+    assert set(roles[first:first + len(experimental)]) == {"experimental"}  # one section
+    assert LPTConfig.experimental_values("plan_init") == ("posteriors",)
+    assert LPTConfig.experimental_values("return_scale") == ("std",)
+    doc = LPTConfig.__doc__
+    for name in experimental + ["latent_init", "env_target"]:
+        assert name in doc
+
+
+def test_the_option_table_of_docs_model_lists_every_field_with_its_default_and_role():
+    import re
+    from dataclasses import fields
+    from pathlib import Path
+
+    from torchrl_lpt.config import LPTConfig
+
+    text = (Path(__file__).parents[2] / "docs" / "model.md").read_text()
+    table = text.split("## Options: `LPTConfig`")[1].split("\n## ")[0]
+    rows = {m[1]: (m[2], m[3]) for m in re.finditer(r"^\| `(\w+)` \| `([^`]*)` \| ([^|]+) \|", table, re.M)}
+    cfg = LPTConfig()
+    assert list(rows) == [f.name for f in fields(LPTConfig)]
+    for name, (default, role) in rows.items():
+        assert default == repr(getattr(cfg, name)), name
+        assert role.split(";")[0].strip() == LPTConfig.role(name), name
+        assert ("experimental value" in role) == bool(LPTConfig.experimental_values(name)), name
+
+
+def test_planning_overrides_change_how_a_trained_model_plans_and_nothing_else():
+    from torchrl_lpt.config import PLANNING_FIELDS, LPTConfig, apply_planning_overrides
+
+    cfg = apply_planning_overrides(LPTConfig(), ["plan_init=posteriors", "plan_bank_k=64", "plan_langevin_steps=0"])
+    assert (cfg.plan_init, cfg.plan_bank_k, cfg.plan_langevin_steps) == ("posteriors", 64, 0)
+    assert all(LPTConfig.role(k) for k in PLANNING_FIELDS)
+    with pytest.raises(KeyError, match="'hidden' is set by the trained model"):
+        apply_planning_overrides(LPTConfig(), ["hidden=8"])
+    with pytest.raises(ValueError, match="plan_bank_start_k chooses among posteriors: it needs plan_init=posteriors"):
+        apply_planning_overrides(LPTConfig(), ["plan_bank_start_k=2"])
+    with pytest.raises(ValueError, match="plan_langevin_steps=-1 is invalid"):
+        apply_planning_overrides(LPTConfig(), ["plan_langevin_steps=-1"])

@@ -145,3 +145,55 @@ def test_the_paper_flavour_of_a_preset_is_the_papers_model_and_nothing_else():
     assert differ == set(PAPER_MODEL)
     assert preset_for("torchrl_lpt/maze2d-umaze-v0", paper=True).to_dict() == get_preset("maze2d-umaze", paper=True).to_dict()
     assert get_preset("hopper", paper=True, action_std=0.7).action_std == 0.7  # overrides still win
+
+
+# Every LPTConfig field that a module, the loss or the actor also takes: (where, its argument's name).
+SHARED_DEFAULTS = {
+    "n_layers": ("TrajectoryGenerator", "n_layers"), "n_heads": ("TrajectoryGenerator", "n_heads"),
+    "hidden": ("TrajectoryGenerator", "hidden"), "context_length": ("TrajectoryGenerator", "context_length"),
+    "max_timestep": ("TrajectoryGenerator", "max_timestep"), "dropout": ("TrajectoryGenerator", "dropout"),
+    "action_std": ("TrajectoryGenerator", "action_std"), "latent_init": ("TrajectoryGenerator", "latent_init"),
+    "attention": ("TrajectoryGenerator", "attention"),
+    "prior": ("make_prior", "kind"), "unet_dim": ("UNetPrior", "dim"), "unet_dim_mults": ("UNetPrior", "dim_mults"),
+    "return_hidden": ("ReturnHead", "hidden"), "return_sigma": ("ReturnHead", "sigma"),
+    "langevin_steps": ("LPTLoss", "langevin_steps"),
+    "langevin_steps_persistent": ("LPTLoss", "langevin_steps_persistent"),
+    "langevin_step_size": ("LPTLoss", "langevin_step_size"), "return_weight": ("LPTLoss", "return_weight"),
+    "guidance_weight": ("LPTActor", "guidance_weight"), "plan_langevin_steps": ("LPTActor", "langevin_steps"),
+    "plan_step_size": ("LPTActor", "langevin_step_size"), "plan_bank_k": ("LPTActor", "plan_bank_k"),
+    "plan_bank_start_k": ("LPTActor", "plan_bank_start_k"),
+}
+# Fields that a module takes under another form, and why their defaults differ.
+NOT_SHARED = {
+    "latent_tokens": "with latent_dim, the generator's latent_shape (checked below)",
+    "latent_dim": "with latent_tokens, the generator's latent_shape (checked below)",
+    "action_bound": "the modules take action_low / action_high from the env's action spec (no spec: unbounded)",
+    "plan_init": "LPTActor(plan_init=None) starts from what it is given (init_chain -> 'chain', the config's)",
+    "return_scale": "ReturnHead takes the number; the config's None means the dataset's (make_lpt_modules)",
+    "plan_bank": "LPTActor takes the bank itself; the config names which one the factory builds",
+}
+
+
+def _defaults():
+    import inspect
+
+    from torchrl_lpt.actor import LPTActor
+    from torchrl_lpt.modules.generator import TrajectoryGenerator
+    from torchrl_lpt.modules.prior import UNetPrior
+    from torchrl_lpt.modules.return_head import ReturnHead
+
+    where = {"TrajectoryGenerator": TrajectoryGenerator, "UNetPrior": UNetPrior, "ReturnHead": ReturnHead,
+             "LPTLoss": LPTLoss, "LPTActor": LPTActor, "make_prior": make_prior}
+    return {name: {k: p.default for k, p in inspect.signature(obj).parameters.items()} for name, obj in where.items()}
+
+
+def test_every_field_the_modules_share_with_lptconfig_has_its_default():
+    cfg, defaults = LPTConfig(), _defaults()
+    differ = {field: (getattr(cfg, field), defaults[obj][arg]) for field, (obj, arg) in SHARED_DEFAULTS.items()
+              if tuple(np.atleast_1d(defaults[obj][arg])) != tuple(np.atleast_1d(getattr(cfg, field)))}
+    assert not differ, f"LPTConfig default vs the module's: {differ}"
+    assert tuple(defaults["TrajectoryGenerator"]["latent_shape"]) == cfg.latent_shape
+    # any other field that a module takes under its own name is listed in one of the two tables
+    taken = {arg for params in defaults.values() for arg in params}
+    unlisted = {f for f in cfg.to_dict() if f in taken} - set(SHARED_DEFAULTS) - set(NOT_SHARED)
+    assert not unlisted, f"shared with a module but unchecked: {unlisted}"
