@@ -1,13 +1,17 @@
 """Which choices make the generator use the plan? One training per variant, then the diagnostics.
 
-    python experiments/plan_sweep.py --out runs/plan_sweep [--steps 1500] [--resume] [--variants v0 v1 ...]
+    python experiments/plan_sweep.py --out runs/plan_sweep [--steps 1500] [--resume] [--variants v0 v1 ...] [key=value ...]
 
 Each variant is a set of ``LPTConfig`` overrides on the maze2d-umaze preset with the
 example's small CPU profile. It trains on a generated maze2d-umaze dataset (seed 0),
 measures :func:`torchrl_lpt.diagnostics.plan_diagnostics` on held-out trajectories
 (a second dataset generated with seed 1) and scores LPT / LPT-EI in the env.
 Results go to ``OUT/results.json`` (one entry per finished variant; ``--resume``
-skips them and continues unfinished trainings from their checkpoints).
+skips them and continues unfinished trainings from their checkpoints). ``key=value`` overrides (the
+example's parser) apply on top of every variant.
+
+The variants v4 (``action_token_dropout=0.5``) and v7 (``langevin_grad_clip=100``) of experiments/LOG.md's
+table used options removed from ``LPTConfig`` in 0.1.x; their rows stand as measured at the time.
 """
 from __future__ import annotations
 
@@ -66,7 +70,14 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     p.add_argument("--resume", action="store_true")
-    args = p.parse_args(argv)
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="LPTConfig overrides on top of every variant, as examples/lpt_d4rl.py takes them")
+    args = p.parse_intermixed_args(argv)
+    try:  # every variant's config is made before any training: a bad key costs nothing
+        configs = {name: apply_overrides(apply_overrides(get_preset("maze2d-umaze"), {**BASE, **VARIANTS[name]}),
+                                         args.overrides) for name in args.variants}
+    except (KeyError, ValueError) as err:
+        p.error(err.args[0] if err.args else str(err))
     torch.set_num_threads(1)
     out, data = Path(args.out), Path(args.data)
     out.mkdir(parents=True, exist_ok=True)
@@ -83,7 +94,7 @@ def main(argv=None):
         if name in results:
             print(f"{name}: done, skipped")
             continue
-        cfg = apply_overrides(get_preset("maze2d-umaze"), {**BASE, **VARIANTS[name]})
+        cfg = configs[name]
         t0 = time.perf_counter()
         res = train(train_ds, cfg, steps=args.steps, seed=args.seed, checkpoint=out / name / "checkpoint.pt",
                     resume=args.resume, checkpoint_every=250, progress=True)
@@ -103,7 +114,7 @@ def main(argv=None):
                          ref_scores=train_ds.ref_scores, max_steps=cfg.max_episode_steps, parallel=False)
             scores[label] = {"score": r.score, "success": float(r.success.mean()), "returns": r.returns.tolist()}
             print(f"{name} {label}: score {r.score:.1f} success {r.success.mean():.0%}")
-        results[name] = {"overrides": VARIANTS[name], "train_s": train_s, "diagnostics": diag.to_dict(),
+        results[name] = {"overrides": VARIANTS[name], "cli_overrides": args.overrides, "train_s": train_s, "diagnostics": diag.to_dict(),
                          "diagnostics_ei": diag_ei.to_dict(), "scores": scores, "steps": args.steps,
                          "final_train": res.history[-1] if res.history else {}}
         results_path.write_text(json.dumps(results, indent=2))
