@@ -104,9 +104,10 @@ def unstable_guidance(plain: PlanDiagnostics, guided: PlanDiagnostics, return_st
 
     Raising ``w`` multiplies the return term's pull towards ``y``; a sampler that follows it brings
     ``r(U(z))`` closer. Farther means the chain overshot: with a return head that is sharp in ``z`` (e.g.
-    ``return_scale="std"``) a step of the official size jumps past the target into the flat region where
-    the head predicts the data's common return, and stays there (experiments/LOG.md, "maze2d-medium with
-    the return at the data's spread"). A smaller ``plan_step_size`` with more ``plan_langevin_steps`` fixes it.
+    the experimental ``return_scale="std"``) a step of the official size jumps past the target into the flat
+    region where the head predicts the data's common return, and stays there (maze2d-medium, w = 3: plans
+    for y = 52 predicted 2.2 after 20 steps of 0.045, 51.5 after 200 steps of 0.0045; docs/model.md). A
+    smaller ``plan_step_size`` with more ``plan_langevin_steps`` fixes it.
     """
     if not return_std >= 0:
         raise ValueError(f"return_std must be >= 0, got {return_std}")
