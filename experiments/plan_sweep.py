@@ -1,6 +1,6 @@
 """Which choices make the generator use the plan? One training per variant, then the diagnostics.
 
-    python experiments/plan_sweep.py --out runs/plan_sweep [--steps 1500] [--resume] [--variants v0 v1 ...] [key=value ...]
+    python experiments/plan_sweep.py --out runs/plan_sweep [--steps 1500] [--resume] [key=value ...] [--variants v0 ...]
 
 Each variant is a set of ``LPTConfig`` overrides on the maze2d-umaze preset with the
 example's small CPU profile. It trains on a generated maze2d-umaze dataset (seed 0),
@@ -114,7 +114,8 @@ def main(argv=None):
                          ref_scores=train_ds.ref_scores, max_steps=cfg.max_episode_steps, parallel=False)
             scores[label] = {"score": r.score, "success": float(r.success.mean()), "returns": r.returns.tolist()}
             print(f"{name} {label}: score {r.score:.1f} success {r.success.mean():.0%}")
-        results[name] = {"overrides": VARIANTS[name], "cli_overrides": args.overrides, "train_s": train_s, "diagnostics": diag.to_dict(),
+        results[name] = {"overrides": VARIANTS[name], "cli_overrides": args.overrides, "train_s": train_s,
+                         "diagnostics": diag.to_dict(),
                          "diagnostics_ei": diag_ei.to_dict(), "scores": scores, "steps": args.steps,
                          "final_train": res.history[-1] if res.history else {}}
         results_path.write_text(json.dumps(results, indent=2))

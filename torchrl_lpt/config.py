@@ -21,7 +21,8 @@ import re
 import typing
 from dataclasses import dataclass, fields, replace
 
-__all__ = ["LPTConfig", "PLANNING_FIELDS", "REMOVED", "apply_overrides", "apply_planning_overrides", "parse_value", "parse_overrides"]
+__all__ = ["LPTConfig", "PLANNING_FIELDS", "REMOVED", "apply_overrides", "apply_planning_overrides", "parse_value",
+           "parse_overrides"]
 
 from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS  # noqa: E402  (one definition)
 

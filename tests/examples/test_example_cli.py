@@ -48,7 +48,8 @@ def test_list_overrides_prints_every_key_with_its_value(capsys):
     assert "preset maze2d-umaze, --profile small" in text and "  hidden=32\n" in text
     assert all(f"  {f.name}=" in text for f in fields(LPTConfig)) and "  bc.train_steps=2000" in text
     # what is not the recommended LPT says so: the paper's fields, experimental values, the experimental section
-    assert "  latent_init='default'  # paper: " in text and "  plan_init='chain'  # experimental value: 'posteriors'" in text
+    assert "  latent_init='default'  # paper: " in text
+    assert "  plan_init='chain'  # experimental value: 'posteriors'" in text
     section = text.split("experimental, kept for study")[1].split("--baseline")[0]
     assert [line.split("=")[0].strip() for line in section.splitlines()[1:] if "=" in line] == [
         "plan_bank", "plan_bank_k", "plan_bank_start_k"]
