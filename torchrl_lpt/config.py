@@ -1,6 +1,11 @@
 """LPT's configuration schema: :class:`LPTConfig` (every field, with its range checked by
 :meth:`LPTConfig.validate`) and the one ``key=value`` parser of the package
-(:func:`parse_overrides`, :func:`apply_overrides`; the baselines' configs use it too).
+(:func:`parse_overrides`, :func:`apply_overrides`; the baselines' configs, the example, the diagnostics and
+the studies under experiments/ use it; :func:`apply_planning_overrides` is its form for a trained model).
+
+Every field has a role (:meth:`LPTConfig.role`): *product* (the recommended LPT and its training), *paper*
+(the paper's exact setting, one argument away) or *experimental* (kept for study, grouped last). Options
+removed from the config (:data:`REMOVED`) are refused with the reason.
 
 The per-task values (the paper's appendix tables and the official code's settings) are data in
 :mod:`torchrl_lpt.presets` (``PRESETS``, :func:`~torchrl_lpt.presets.get_preset`,
@@ -27,7 +32,7 @@ __all__ = ["LPTConfig", "PLANNING_FIELDS", "REMOVED", "apply_overrides", "apply_
 from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS  # noqa: E402  (one definition)
 
 
-# What each field is for (``ROLE`` in a field's metadata; ``--list-overrides`` and docs/model.md's option
+# What each field is for (``"role"`` in a field's metadata; ``--list-overrides`` and docs/model.md's option
 # table print it): "product" -- the recommended LPT and its training; "paper" -- kept so that the paper's
 # exact setting is one argument away (``get_preset(name, paper=True)``); "experimental" -- kept for study,
 # not part of the recommended LPT (docs/results.md says what each measured).
