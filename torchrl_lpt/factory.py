@@ -116,7 +116,7 @@ def warn_far_return_scale(scale: float, spec: dict) -> None:
         warnings.warn(
             f"return_scale {scale:g} is {ratio:.3g}x the training returns' standard deviation {std:g} "
             f"(data {spec.get('source', '?')!r}): the return head's sigma (return_sigma, in units of the scale) is "
-            f"then far from the returns' spread. Set return_scale='std' (or a number near {std:.3g}) unless this "
+            f"then far from the returns' spread. Set return_scale to a number near {std:.3g} (or 'std') unless this "
             "is the paper's setting you mean to reproduce", UserWarning, stacklevel=3)
 
 
