@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from target_sweep import example_env_factory  # noqa: E402  (the example's env, as target_sweep plays it)
+from target_sweep import example_env_factory, take_back_overrides  # noqa: E402  (as target_sweep plays it)
 
 from torchrl_lpt.config import LPTConfig, apply_planning_overrides, parse_overrides  # noqa: E402
 
@@ -63,6 +63,7 @@ def main(argv=None):
                         "(fresh|chains, default fresh), plan_langevin_steps (default 0), plan_bank_start_k (default 0: "
                         "the return alone; N >= 1 with plan_bank=fresh and 0 steps)")
     args = p.parse_intermixed_args(argv)
+    take_back_overrides(args, "targets")
     if args.episodes < 1:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     if not Path(args.checkpoint).is_file():

@@ -40,12 +40,22 @@ def example_env_factory():
     return module.env_factory
 
 
+def take_back_overrides(args, *flags: str) -> None:
+    """Give the ``key=value`` items that a multi-value flag swallowed (``--targets 0 data_max plan_init=chain``)
+    back to ``args.overrides``: no target nor weight has an ``=``."""
+    for flag in flags:
+        values = getattr(args, flag)
+        if values:
+            args.overrides += [v for v in values if isinstance(v, str) and "=" in v]
+            setattr(args, flag, [v for v in values if not (isinstance(v, str) and "=" in v)])
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint")
     p.add_argument("--root", default=None, help="Minari root (default $MINARI_DATASETS_PATH or ~/.minari/datasets)")
     p.add_argument("--targets", nargs="+", default=["0", "q0.9", "data_max", "ref_max", "env_target"])
-    p.add_argument("--weights", type=float, nargs="+", default=None, help="LPT's guidance weights (default 1 3)")
+    p.add_argument("--weights", nargs="+", default=None, help="LPT's guidance weights (default 1 3)")
     p.add_argument("--policy", choices=["lpt", "dt"], default="lpt",
                    help="lpt: the checkpoint's actor; dt: the run's saved DT baseline with its token at y")
     p.add_argument("--dt-file", default=None, help="--policy dt: the DT file (default dt.pt beside the checkpoint)")
@@ -55,6 +65,11 @@ def main(argv=None):
                    help="how LPT plans, as the example and the diagnostics take it (default: the run's config): "
                         f"{', '.join(PLANNING_FIELDS)}")
     args = p.parse_intermixed_args(argv)
+    take_back_overrides(args, "targets", "weights")
+    try:
+        args.weights = None if args.weights is None else [float(w) for w in args.weights]
+    except ValueError:
+        p.error(f"--weights must be numbers, got {args.weights}")
     if args.episodes < 1:
         p.error(f"--episodes must be >= 1, got {args.episodes}")
     if not Path(args.checkpoint).is_file():
