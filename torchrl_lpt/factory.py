@@ -84,7 +84,7 @@ def make_lpt_modules(spec: dict, cfg: LPTConfig, **generator_kwargs):
         hidden=cfg.hidden, n_layers=cfg.n_layers, n_heads=cfg.n_heads, discrete=spec["discrete"],
         action_low=None if bound is None else -bound, action_high=bound, max_timestep=cfg.max_timestep,
         obs_loc=spec["obs_loc"], obs_scale=spec["obs_scale"], dropout=cfg.dropout, action_std=cfg.action_std,
-        latent_init=cfg.latent_init, action_token_dropout=cfg.action_token_dropout, attention=cfg.attention,
+        latent_init=cfg.latent_init, attention=cfg.attention,
         **generator_kwargs,
     )
     scale = return_scale(spec, cfg)
@@ -110,7 +110,7 @@ def warn_far_return_scale(scale: float, spec: dict) -> None:
         warnings.warn(
             f"return_scale {scale:g} is {ratio:.3g}x the training returns' standard deviation {std:g} "
             f"(data {spec.get('source', '?')!r}): the return head's sigma (return_sigma, in units of the scale) is "
-            f"then far from the returns' spread. Set return_scale='std' (or a number near {std:.3g}) unless this "
+            f"then far from the returns' spread. Set return_scale to a number near {std:.3g} (or 'std') unless this "
             "is the paper's setting you mean to reproduce", UserWarning, stacklevel=3)
 
 
@@ -140,7 +140,7 @@ def build_loss(spec: dict, cfg: LPTConfig, **loss_kwargs) -> LPTLoss:
     """
     return LPTLoss(*make_lpt_modules(spec, cfg), langevin_steps=cfg.langevin_steps,
                    langevin_steps_persistent=cfg.langevin_steps_persistent,
-                   langevin_step_size=cfg.langevin_step_size, langevin_grad_clip=cfg.langevin_grad_clip,
+                   langevin_step_size=cfg.langevin_step_size,
                    return_weight=cfg.return_weight, **loss_kwargs)
 
 

@@ -24,9 +24,10 @@ from typing import Callable
 
 import torch
 
+from .config import check_bank_options
 from .langevin import check_plan_target, crop_batch, posterior_chains
 
-__all__ = ["PLAN_INITS", "DEFAULT_BANK_K", "resolve_target", "check_target", "check_bank_options", "PlanBank",
+__all__ = ["PLAN_INITS", "DEFAULT_BANK_K", "resolve_target", "check_target", "PlanBank",
            "PlanStart", "draw_starts", "best_chain", "first_observations", "nearest_return_rows"]
 
 PLAN_INITS = ("noise", "chain", "posteriors")
@@ -78,17 +79,6 @@ def resolve_target(target, cfg, spec: dict, ref_scores=None) -> float:
 
 
 # ----------------------------------------------------------------------------- the bank
-def check_bank_options(plan_init: str, *, bank=None, k: int | None = None, start_k: int | None = None) -> None:
-    """The plan-bank rule: a bank, its ``plan_bank_k`` and ``plan_bank_start_k`` pick the posteriors a plan starts
-    from, so they come with ``plan_init="posteriors"`` only (``None`` / 0: not given). ``ValueError`` naming what
-    was given. :class:`PlanStart` applies it; the CLIs call it on their explicit flags."""
-    given = [name for name, value in (("plan_bank", bank), ("plan_bank_k", k), ("plan_bank_start_k", start_k or None))
-             if value is not None]
-    if given and plan_init != "posteriors":
-        raise ValueError(f"{' and '.join(given)} choose among posteriors: they need plan_init='posteriors' "
-                         f"(--plan-init posteriors), got plan_init={plan_init!r}")
-
-
 def nearest_return_rows(returns: torch.Tensor, targets, k: int) -> torch.Tensor:
     """Row indices of the ``k`` returns nearest each of ``targets``: nearest first, target by target, each row once."""
     returns = returns.float()

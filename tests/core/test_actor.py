@@ -151,7 +151,7 @@ def test_posteriors_near_the_start_plan_the_bank_row_that_started_nearest_in_nor
     with pytest.raises(ValueError, match="plan_bank_start_k must be an int >= 0"):
         LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, plan_init="posteriors",
                  plan_bank=PlanBank(bank, returns, first), plan_bank_start_k=-1)
-    with pytest.raises(ValueError, match="need plan_init='posteriors'"):
+    with pytest.raises(ValueError, match="need(s)? plan_init=posteriors"):
         LPTActor(make_prior(LATENT), gen, make_return_head(LATENT), target_return=1.0, plan_bank_start_k=2)
 
 
@@ -165,7 +165,7 @@ def test_posteriors_plan_init_refuses_a_bad_bank():
         make_actor(plan_init="posteriors", plan_bank=(bank, returns))
     with pytest.raises(ValueError, match="plan_bank_k must be"):
         make_actor(plan_init="posteriors", plan_bank=PlanBank(bank, returns), plan_bank_k=0)
-    with pytest.raises(ValueError, match="plan_bank choose among posteriors: they need plan_init='posteriors'"):
+    with pytest.raises(ValueError, match="plan_bank chooses among posteriors: it needs plan_init=posteriors"):
         make_actor(plan_init="noise", plan_bank=PlanBank(bank, returns))
     with pytest.raises(ValueError, match="init_chain of shape \\(2, 8\\), got \\(8,\\)"):
         make_actor(init_chain=bank[0, 0])

@@ -6,7 +6,8 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from torchrl_lpt.planning import (PlanBank, PlanStart, best_chain, check_bank_options, check_target, draw_starts,
+from torchrl_lpt.config import check_bank_options
+from torchrl_lpt.planning import (PlanBank, PlanStart, best_chain, check_target, draw_starts,
                                   first_observations, nearest_return_rows, resolve_target)
 
 ROWS = torch.arange(5.0)[:, None].repeat(1, 3)  # bank row i is all i: which row was drawn is readable
@@ -101,9 +102,9 @@ def test_each_planning_rule_is_checked_once_where_the_value_enters():
     bank, chain = PlanBank(ROWS, RETURNS), torch.zeros(2, 3)
     with pytest.raises(TypeError, match="plan_bank must be a torchrl_lpt.planning.PlanBank, got a tuple: pass"):
         PlanStart("posteriors", bank=(ROWS, RETURNS))
-    for kw, match in ((dict(init="noise", bank=bank), "^plan_bank choose among posteriors: they need plan_init="),
-                      (dict(init="chain", chain=chain, k=4), "^plan_bank_k choose among posteriors"),
-                      (dict(init="noise", start_k=2), "^plan_bank_start_k choose among posteriors"),
+    for kw, match in ((dict(init="noise", bank=bank), "^plan_bank chooses among posteriors: it needs plan_init="),
+                      (dict(init="chain", chain=chain, k=4), "^plan_bank_k chooses among posteriors"),
+                      (dict(init="noise", start_k=2), "^plan_bank_start_k chooses among posteriors"),
                       (dict(init="posteriors"), "plan_init='posteriors' needs plan_bank=PlanBank"),
                       (dict(bank=bank, k=0), "plan_bank_k must be an int >= 1, got 0"),
                       (dict(bank=bank, k=True), "plan_bank_k must be an int >= 1, got True"),
@@ -138,7 +139,7 @@ def test_the_target_is_resolved_and_checked_once():
     # the plan-bank rule and the target's finiteness are written once in the package
     src = "\n".join(p.read_text() for p in (Path(__file__).parents[2] / "torchrl_lpt").rglob("*.py")
                     if "baselines" not in p.parts)  # the DT baseline has a target of its own
-    assert src.count("choose among posteriors") == 1 and src.count("must be finite, got") == 1
+    assert src.count("among posteriors: ") == 1 and src.count("must be finite, got") == 1
 
 
 def test_from_config_gives_the_runs_start_and_falls_back_to_noise_before_any_chain():

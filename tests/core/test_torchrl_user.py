@@ -261,7 +261,7 @@ def test_actor_plans_for_the_target_in_the_tensordict_per_env():
     assert seen[1].tolist() == [0.0, 0.0]  # no key: the actor's target_return
     td["target_return"] = torch.tensor([[1.0], [float("nan")], [3.0]])
     td["is_init"][:] = True
-    with pytest.raises(ValueError, match="target_return.*not finite"):
+    with pytest.raises(ValueError, match="target_return.*must be finite"):
         actor(td)
     with pytest.raises(ValueError, match="unknown"):
         actor.set_keys(obs="x")
