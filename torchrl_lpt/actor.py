@@ -18,9 +18,8 @@ from .rolling import RollingWindow, discrete_action, with_newest, window_timeste
 
 __all__ = ["LPTActor"]
 
-STATE_KEYS = ("lpt_z0", "lpt_z", "lpt_obs", "lpt_action", "lpt_step")
-KV_KEYS = ("lpt_kv", "lpt_zkv")  # the KV cache, in the tensordict only with kv_cache_in_rollout=True
-EPISODE_KEY = "lpt_episode"  # which episode the actor's own KV cache holds for an env
+EPISODE_KEY = "lpt_episode"  # which episode an env is in: the actor's KV cache holds a row for known ones
+STATE_KEYS = ("lpt_z0", "lpt_z", "lpt_obs", "lpt_action", "lpt_step", EPISODE_KEY)
 
 
 class LPTActor(TensorDictModuleBase):
@@ -28,7 +27,8 @@ class LPTActor(TensorDictModuleBase):
 
     Per-env state travels in the tensordict (as recurrent states do in TorchRL):
     ``lpt_z0`` / ``lpt_z`` (the plan), ``lpt_obs`` / ``lpt_action`` (the last
-    ``K - 1`` steps, oldest first) and ``lpt_step`` (steps taken). Add
+    ``K - 1`` steps, oldest first), ``lpt_step`` (steps taken) and ``lpt_episode`` (an
+    id of the env's episode). Add
     :meth:`make_tensordict_primer` and ``InitTracker()`` to the env: an env whose
     ``is_init`` is True is (re)planned and its window cleared, the others keep theirs.
     Because the generator's receptive field is exactly ``K`` steps, acting from
@@ -59,16 +59,15 @@ class LPTActor(TensorDictModuleBase):
     window: the same actions (to float rounding) at a fraction of the cost. It reproduces
     the training-time predictions also when ``attention_window`` gives a receptive field
     longer than ``K`` (where the window recompute truncates at ``K`` steps). The cache is
-    ``n_layers * 2 * (2 max_l w_l - 1) * hidden`` floats per env; by default it stays
-    inside the actor, one row per env of the batch it is called on, so that
-    ``env.rollout`` and collectors do not store it at every step (87 MB for 4 envs x 300
-    steps of the hopper model). The tensordict then carries ``lpt_episode``, an id telling
-    which episode the actor's row holds; an env whose episode and step the actor does not
-    hold (a state made by hand, another batch of envs in between, a tensordict acted on
-    twice) is acted from its window instead, exactly as ``kv_cache=False``, until its next
-    episode. ``kv_cache_in_rollout=True``
-    keeps the old layout: the cache travels in the tensordict as ``lpt_kv`` / ``lpt_zkv``
-    (needed to act one actor on several env batches in turn).
+    ``n_layers * 2 * (2 max_l w_l - 1) * hidden`` floats per env; it stays inside the
+    actor, one row per env of the batch it is called on, so that ``env.rollout`` and
+    collectors do not store it at every step (87 MB for 4 envs x 300 steps of the hopper
+    model). An env whose episode (``lpt_episode``) and step the actor does not hold (a
+    state made by hand, another batch of envs in between, a tensordict acted on twice, a
+    replan) is acted from its window instead, exactly as ``kv_cache=False``, until its
+    next episode; one actor acting several env batches in turn thus acts them all from
+    their windows: give each batch its own actor (they may share the modules) to keep the
+    cache.
 
     Acting needs the generator's incremental interface (the KV cache, or a left-padded
     window with absolute timesteps), which keys cannot carry: ``trajectory_generator``
@@ -110,8 +109,7 @@ class LPTActor(TensorDictModuleBase):
         sample: True: sample actions (Gaussian with the generator's ``action_std`` /
             categorical); False: the mean / argmax; None (default): follow the exploration type.
         kv_cache: act incrementally from a per-env key/value cache (see above). Default True.
-        kv_cache_in_rollout: keep that cache in the tensordict (``lpt_kv``, ``lpt_zkv``) rather
-            than in the actor. Default False.
+        kv_cache_in_rollout: removed (0.1.0): the cache is always held by the actor; passing it raises.
         observation_key, action_key, action_mask_key, target_return_key, is_init_key, replan_key: env
             keys (nested keys fine; also :meth:`set_keys`).
     """
@@ -140,9 +138,14 @@ class LPTActor(TensorDictModuleBase):
         is_init_key: NestedKey = "is_init",
         replan_key: NestedKey = "lpt_replan",
         kv_cache: bool = True,
-        kv_cache_in_rollout: bool = False,
+        kv_cache_in_rollout: bool | None = None,
     ):
         super().__init__()
+        if kv_cache_in_rollout is not None:
+            raise TypeError("LPTActor: kv_cache_in_rollout was removed in 0.1.0: the KV cache is held by the actor "
+                            "and never travels in the tensordict (lpt_kv / lpt_zkv are gone); to act several env "
+                            "batches in turn with the cache, give each batch its own LPTActor (they may share the "
+                            "modules)")
         if not (isinstance(trajectory_generator, TensorDictModule) and hasattr(trajectory_generator.module, "blocks")):
             raise TypeError(
                 "LPTActor acts through the generator's incremental interface (KV cache, left-padded window with "
@@ -184,11 +187,7 @@ class LPTActor(TensorDictModuleBase):
         # the cache reads a_{t-1} from the window; with K = 1 there is none to read, which only
         # matters when a longer receptive field would still see it
         self.kv_cache = TrajectoryKVCache(gen) if kv_cache and (self.window or gen.receptive_field == 1) else None
-        self.kv_cache_in_rollout = bool(kv_cache_in_rollout)
-        if self.kv_cache is None:
-            self.state_keys = STATE_KEYS
-        else:
-            self.state_keys = STATE_KEYS + (KV_KEYS if self.kv_cache_in_rollout else (EPISODE_KEY,))
+        self.state_keys = STATE_KEYS
         self._window = RollingWindow("LPTActor", self.state_specs(), windows=("lpt_obs", "lpt_action"), step="lpt_step")
         self._rows = None  # the actor-held KV cache: (kv [N, ...], zkv [N, ...], episode id [N], its step [N])
         self._episodes = itertools.count(secrets.randbits(40) << 20)  # ids unlikely to clash across actors
@@ -263,12 +262,8 @@ class LPTActor(TensorDictModuleBase):
             "lpt_obs": Unbounded(shape=(self.window, gen.obs_dim)),
             "lpt_action": Unbounded(shape=(self.window, gen.action_dim)),
             "lpt_step": Unbounded(shape=(1,), dtype=torch.int64),
+            EPISODE_KEY: Unbounded(shape=(1,), dtype=torch.int64),
         }
-        if self.kv_cache is not None and self.kv_cache_in_rollout:
-            specs["lpt_kv"] = Unbounded(shape=self.kv_cache.state_shape())
-            specs["lpt_zkv"] = Unbounded(shape=self.kv_cache.latent_shape())
-        elif self.kv_cache is not None:
-            specs[EPISODE_KEY] = Unbounded(shape=(1,), dtype=torch.int64)
         return specs
 
     def make_tensordict_primer(self):
@@ -346,89 +341,82 @@ class LPTActor(TensorDictModuleBase):
         td, obs, is_init, state = self._window.begin(tensordict, observation_key=self.observation_key,
                                                      obs_dim=gen.obs_dim, is_init_key=self.is_init_key)
         N, device = obs.shape[0], obs.device
-        in_td_cache = self.kv_cache is not None and self.kv_cache_in_rollout
-        derive_zkv = in_td_cache and td.get("lpt_zkv", None) is None  # a state given without it
         # (windows and step counters of the envs with is_init are zeroed already)
         # the plan is passed on to "next" as a copy: root and next never share a tensor
         z0, z = state["lpt_z0"].clone(), state["lpt_z"].clone()
-        past_obs, past_act, step = state["lpt_obs"], state["lpt_action"], state["lpt_step"]
-        zkv, kv, episode, held, held_step = None, None, None, None, None
-        if in_td_cache:
-            zkv = self.kv_cache.latent_kv(z) if derive_zkv else state["lpt_zkv"].clone()
-            kv = state["lpt_kv"]
-        elif self.kv_cache is not None:
-            kv, zkv, held, held_step = self._held_rows(N, device)
-            episode = state[EPISODE_KEY].reshape(N).clone()
+        past_obs, past_act, step = state["lpt_obs"], state["lpt_action"], state["lpt_step"].reshape(N)
+        episode = state[EPISODE_KEY].reshape(N).clone()
+        kv, zkv, held, held_step = self._held_rows(N, device)  # the actor's cache rows, and whose they are
         if is_init.any():
             idx = is_init.nonzero().squeeze(-1)
             new_z0, new_z = self._plan_for(td, obs, idx, device)
             z0[idx], z[idx] = new_z0, new_z
-            if zkv is not None:
+            episode[idx] = torch.tensor([next(self._episodes) for _ in range(len(idx))], device=device)
+            if kv is not None:
                 zkv[idx] = self.kv_cache.latent_kv(new_z)
-            if episode is not None:
-                episode[idx] = torch.tensor([next(self._episodes) for _ in range(len(idx))], device=device)
                 held[idx], held_step[idx] = episode[idx], 0
         replan = td.get(self.replan_key, None)
         replan = None if replan is None else replan.reshape(N).bool() & ~is_init
         if replan is not None and replan.any():
             # a new plan, same episode: the window and the step counter stay
-            if in_td_cache:
-                raise ValueError(f"LPTActor: {self.replan_key!r} with kv_cache_in_rollout=True: the cache in the "
-                                 "tensordict was computed under the old plan; use the actor-held cache (default) "
-                                 "or kv_cache=False")
             idx = replan.nonzero().squeeze(-1)
-            new_z0, new_z = self._plan_for(td, obs, idx, device)
-            z0[idx], z[idx] = new_z0, new_z
-            if zkv is not None:
-                zkv[idx] = self.kv_cache.latent_kv(new_z)
-            if held is not None:
-                held[idx] = -1  # its cached keys/values belong to the old plan: the window from now on
+            z0[idx], z[idx] = self._plan_for(td, obs, idx, device)
+            held[idx] = -1  # its cached keys/values belong to the old plan: the window from now on
 
-        pred, new_kv = None, None
-        if self.kv_cache is not None:
+        # envs whose cache row the actor holds at this step; the others (another episode, a step acted
+        # already: the same tensordict given twice, a replan, no cache) are acted from their window
+        cached = (episode == held) & (held_step == step)
+        pred = None
+        if cached.any():
             # a reset env's stale cache needs no clearing: its step counter (now 0) masks it
             prev_action = past_act[:, -1] if self.window else torch.zeros(N, gen.action_dim, device=device)
-            # the actor-held cache is only ever passed back as returned: it may be advanced in place
-            pred, new_kv = self.kv_cache.step(obs, prev_action, step.reshape(N), kv, zkv, reuse=not in_td_cache)
-        # envs whose cache row the actor does not hold at this step (another episode, or a step
-        # acted already: the same tensordict given twice)
-        stray = None if episode is None else (episode != held) | (held_step != step.reshape(N))
-        if pred is None or (stray is not None and stray.any()):
+            # the actor-held cache is only ever passed back as returned: it is advanced in place
+            pred, kv = self.kv_cache.step(obs, prev_action, step, kv, zkv, reuse=True)
+        if not cached.all():
             window_pred = self._window_action(obs, past_obs, past_act, step, z)
-            pred = window_pred if pred is None else torch.where(stray[:, None], window_pred, pred)
+            pred = window_pred if pred is None else torch.where(cached[:, None], pred, window_pred)
         action = self._select(pred, td.get(self.action_mask_key, None))
 
         td.set(self.action_key, action)
         new_state = {"lpt_z0": z0, "lpt_z": z, **self._window.advance(state, {"lpt_obs": obs, "lpt_action": action})}
-        if in_td_cache:
-            new_state["lpt_kv"], new_state["lpt_zkv"] = new_kv, zkv
-        elif episode is not None:
-            if stray.any():  # their new cache rows are not theirs: window acting for the rest of the episode
-                held = torch.where(stray, torch.full_like(held, -1), held)
-            self._rows = (new_kv, zkv, held, step.reshape(N) + 1)
-            new_state[EPISODE_KEY] = episode.reshape(N, 1)
+        new_state[EPISODE_KEY] = episode.reshape(N, 1)
+        if kv is not None:  # the rows not cached now are not theirs: the window for the rest of their episode
+            self._rows = (kv, zkv, torch.where(cached, held, torch.full_like(held, -1)), step + 1)
         return self._window.end(tensordict, td, new_state)
 
     def _held_rows(self, N: int, device):
-        """The actor-held cache for ``N`` envs: ``(kv, zkv, episode id, step)`` per row; fresh rows hold none."""
+        """The actor-held cache for ``N`` envs: ``(kv, zkv, episode id, step)`` per row; fresh rows hold none
+        (episode -1), and without a cache ``kv`` and ``zkv`` are None."""
+        none = torch.full((N,), -1, dtype=torch.int64, device=device)
+        if self.kv_cache is None:
+            return None, None, none, none.clone()
         rows = self._rows
         if rows is None or rows[0].shape[0] != N or rows[0].device != torch.device(device):
             kv = torch.zeros(N, *self.kv_cache.state_shape(), device=device)
             zkv = torch.zeros(N, *self.kv_cache.latent_shape(), device=device)
-            none = torch.full((N,), -1, dtype=torch.int64, device=device)
             return kv, zkv, none, none.clone()
         # not copied: only the actor holds these rows, and what it writes into them (new plans' latent
         # keys/values, new episode ids) is what it stores back at the end of the call
         return rows
 
     def _window_action(self, obs, past_obs, past_act, step, z) -> torch.Tensor:
-        """The prediction from the window of the last ``K`` steps, left-padded at the episode start: ``[N, act]``."""
+        """The prediction from the window of the last ``K`` steps: ``[N, act]``. At an episode's start the
+        window holds fewer steps; envs are grouped by how many, so that no window is padded."""
         N, device, gen = obs.shape[0], obs.device, self.generator
         obs_win = with_newest(past_obs, obs)  # [N, K, obs]
         act_win = with_newest(past_act, torch.zeros(N, gen.action_dim, device=device))  # this step's: unknown
-        timestep = window_timesteps(step, obs_win.shape[1])  # [N, K]
-        valid = timestep >= 0
-        return gen(obs_win, act_win, z, timestep=timestep.clamp_min(0), valid=valid)[:, -1]
+        K = obs_win.shape[1]
+        timestep = window_timesteps(step, K)  # [N, K], negative before the episode's start
+        length = (step + 1).clamp(max=K)  # [N] steps of the episode in the window
+        lengths = length.unique().tolist()
+        if len(lengths) == 1:  # (one window length: the usual case, no grouping)
+            n = lengths[0]
+            return gen(obs_win[:, K - n:], act_win[:, K - n:], z, timestep=timestep[:, K - n:])[:, -1]
+        pred = obs.new_empty(N, gen.action_dim)
+        for n in lengths:
+            rows = (length == n).nonzero().squeeze(-1)
+            pred[rows] = gen(obs_win[rows, K - n:], act_win[rows, K - n:], z[rows], timestep=timestep[rows, K - n:])[:, -1]
+        return pred
 
     def _select(self, pred: torch.Tensor, action_mask: torch.Tensor | None) -> torch.Tensor:
         gen = self.generator

@@ -75,6 +75,7 @@ def test_block_step_equals_the_block_on_the_whole_sequence(window, n):
     """The KV-cache step's block API: the newest n tokens against the keys/values of the ones before
     give the block's full-sequence output at those tokens (and leave their own keys/values in kv)."""
     from torchrl_lpt.modules import sliding_window_mask
+    from torchrl_lpt.modules.cache import block_step
 
     block = _gen(aw=window, n_layers=1).blocks[0]
     B, L, h = 2, 13, 16
@@ -87,10 +88,10 @@ def test_block_step_equals_the_block_on_the_whole_sequence(window, n):
     allowed = sliding_window_mask(L, window)[-n:]  # (n, L)
     mask = torch.zeros(B, n, L, dtype=x.dtype).masked_fill_(~allowed, float("-inf"))
     latent_kv = block.cross.latent_kv(zt)
-    out = block.step(x[:, -n:], kv, mask, latent_kv)
+    out = block_step(block, x[:, -n:], kv, mask, latent_kv)
     torch.testing.assert_close(out, full[:, -n:], rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(kv, merged, rtol=1e-12, atol=1e-12)
-    last = block.step(x[:, -n:], kv, mask, latent_kv, last_only=True)
+    last = block_step(block, x[:, -n:], kv, mask, latent_kv, last_only=True)
     torch.testing.assert_close(last, full[:, -1:], rtol=1e-12, atol=1e-12)
 
 
@@ -272,13 +273,9 @@ def _first_step(actor, N=3):
     return out, nxt
 
 
-def test_state_without_plan_keys_is_completed_from_the_plan():
-    actor = _actor(kv_cache_in_rollout=True)  # the cache travels in the tensordict
-    out, nxt = _first_step(actor)
-    with torch.no_grad():
-        full = actor(nxt.clone())["action"]
-        derived = actor(nxt.exclude("lpt_zkv"))["action"]  # e.g. a hand-made state: derived from lpt_z
-    torch.testing.assert_close(derived, full)
+def test_kv_cache_in_rollout_is_removed_with_a_clear_error():
+    with pytest.raises(TypeError, match="kv_cache_in_rollout was removed.*own LPTActor"):
+        _actor(kv_cache_in_rollout=True)
 
 
 def test_actor_held_cache_falls_back_to_the_window_for_envs_it_does_not_hold():
@@ -317,15 +314,6 @@ def test_kv_cache_in_a_collector():
     with torch.no_grad():
         full = gen.module(batch["observation"], batch["action"], batch["next", "lpt_z"][:, 0])
     torch.testing.assert_close(batch["action"], full, rtol=1e-5, atol=1e-6)
-
-    # opt-in: the cache travels in the tensordict, and the collector stores it
-    actor = LPTActor(make_prior(latent), gen, make_return_head(latent), target_return=1.0, langevin_steps=2,
-                     kv_cache_in_rollout=True).eval()
-    env = TransformedEnv(SerialEnv(2, make), actor.make_tensordict_primer())
-    collector = Collector(env, actor, frames_per_batch=8, total_frames=8, exploration_type=ExplorationType.DETERMINISTIC)
-    batch = next(iter(collector))
-    collector.shutdown()
-    assert batch["lpt_kv"].shape[-4:] == actor.kv_cache.state_shape()
 
 
 def test_mish_equals_aten_mish():
@@ -410,9 +398,10 @@ def test_bf16_autocast_runs_through_the_blocked_kernel():
 def test_bool_mask_dropout_equals_torch_dropout_bit_for_bit():
     """The CPU training dropout keeps a bool mask for the backward; values, gradients and the RNG stream are
     those of ``F.dropout``, and in eval mode it is the identity without the module call."""
-    from torchrl_lpt.modules.generator import _dropout
+    import torchrl_lpt.modules.fastpaths as fastpaths
+    from torchrl_lpt.modules.fastpaths import MaskDropout
 
-    drop = torch.nn.Dropout(0.1).train()
+    drop = MaskDropout(0.1).train()
     x = torch.randn(4, 30, 16, requires_grad=True)
     g = torch.randn(4, 30, 16)
     torch.manual_seed(3)
@@ -420,7 +409,7 @@ def test_bool_mask_dropout_equals_torch_dropout_bit_for_bit():
     (ga,) = torch.autograd.grad(a, x, g)
     after_a = torch.rand(3)
     torch.manual_seed(3)
-    b = _dropout(drop, x)
+    b = drop(x)
     (gb,) = torch.autograd.grad(b, x, g)
     assert torch.equal(a, b) and torch.equal(ga, gb) and torch.equal(torch.rand(3), after_a)
     # a whole generator trained one step: the same loss and gradients with F.dropout's own module
@@ -429,18 +418,17 @@ def test_bool_mask_dropout_equals_torch_dropout_bit_for_bit():
     torch.manual_seed(5)
     lp = gen.log_prob(obs, act, z).sum()
     grads = torch.autograd.grad(lp, list(gen.parameters()))
-    import torchrl_lpt.modules.generator as generator_module
-    plain = generator_module._MaskDropout.apply
+    plain = fastpaths._MaskDropoutFn.apply
     try:
-        generator_module._MaskDropout.apply = lambda t, p: F.dropout(t, p, training=True)
+        fastpaths._MaskDropoutFn.apply = lambda t, p: F.dropout(t, p, training=True)
         torch.manual_seed(5)
         lp_ref = gen.log_prob(obs, act, z).sum()
         grads_ref = torch.autograd.grad(lp_ref, list(gen.parameters()))
     finally:
-        generator_module._MaskDropout.apply = plain
+        fastpaths._MaskDropoutFn.apply = plain
     assert torch.equal(lp, lp_ref) and all(torch.equal(u, v) for u, v in zip(grads, grads_ref))
     drop.eval()
-    assert _dropout(drop, x) is x
+    assert drop(x) is x
 
 
 def test_eval_mode_switches_only_modules_in_train_mode():

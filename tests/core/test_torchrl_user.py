@@ -310,11 +310,8 @@ def test_bad_input_names_the_problem():
                           z0_key="z0_new")
     with pytest.raises(TypeError, match="TensorDictModule around a TrajectoryGenerator"):
         LPTActor(make_prior(LATENT), TensorDictSequential(gen), head, target_return=0.0)
-    actor = _actor(kv_cache_in_rollout=True)
-    td = TensorDict({"observation": torch.randn(2, 3), "is_init": torch.tensor([[True], [False]]),
-                     "lpt_replan": torch.ones(2, 1, dtype=torch.bool)}, [2])
-    with pytest.raises(ValueError, match="lpt_replan.*kv_cache_in_rollout"):
-        actor(td)
+    with pytest.raises(TypeError, match="kv_cache_in_rollout was removed"):
+        _actor(kv_cache_in_rollout=True)
     with pytest.raises(KeyError, match=r"no episode key .*traj"):
         TrajectoryDataset.from_ted(step_wise_data(2), traj_key="traj", observation_keys=[OBS], action_key=ACT)
     with pytest.raises(KeyError, match=r"no .*agent.*action"):

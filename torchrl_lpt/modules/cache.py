@@ -20,14 +20,20 @@ cross-attention keys/values of the episode's plan ``z`` (:meth:`TrajectoryKVCach
 computed once per episode). Which cached tokens
 exist is derived from the step counter, so a fresh episode needs no zeroed
 cache: tokens before step 0 are masked (their weight is exactly 0).
+
+:func:`block_step` is one generator block on the newest tokens against cached keys and values: the block's
+own projections and residual wiring, with dense attention under an explicit mask.
 """
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
+from torch import nn
 
+from .fastpaths import conditioned
 from .generator import TrajectoryGenerator
 
-__all__ = ["TrajectoryKVCache", "RING_STEPS"]
+__all__ = ["TrajectoryKVCache", "RING_STEPS", "block_step"]
 
 RING_STEPS = 64  # steps of spare slots in a reused cache's buffer: one copy of the cache every 64 steps
 
@@ -137,7 +143,7 @@ class TrajectoryKVCache:
         last = len(g.blocks) - 1
         for layer, block in enumerate(g.blocks):
             # the last layer evaluates s_t only: a_{t-1} only had to leave its keys
-            x = block.step(x, kv[:, layer], masks[:, layer], latent_kv[:, layer], last_only=layer == last)
+            x = block_step(block, x, kv[:, layer], masks[:, layer], latent_kv[:, layer], last_only=layer == last)
         return g.action_output(x[:, 0]), kv[:, :, :, 2:]
 
     def _window(self, cache: torch.Tensor, reuse: bool) -> torch.Tensor:
@@ -158,3 +164,27 @@ class TrajectoryKVCache:
         self._ring = (buffer, 2) if reuse else None
         return buffer[:, :, :, :C + 2]
 
+
+def block_step(block: nn.Module, x: torch.Tensor, kv: torch.Tensor, mask: torch.Tensor, latent_kv: torch.Tensor,
+               last_only: bool = False) -> torch.Tensor:
+    """A generator block on the ``n`` newest tokens ``x`` ``(N, n, h)``, against cached keys and values.
+
+    Args:
+        block: a block of :class:`TrajectoryGenerator` (``generator.blocks[l]``).
+        kv: ``(N, 2, S, h)`` keys, values: the first ``S - n`` slots hold the cached tokens'; the
+            new tokens' are written into the last ``n`` (in place).
+        mask: ``(N, n, S)`` additive (0 / -inf), which slots each new token sees.
+        latent_kv: ``(N, 2, n_z, h)``, the plan's cross-attention keys/values (``block.cross.latent_kv``).
+        last_only: evaluate only the newest token (the last layer: the others only leave keys).
+
+    Returns:
+        ``(N, n, h)``, or ``(N, 1, h)`` with ``last_only``: the block's full-sequence output at those tokens.
+    """
+    attn, n = block.attn, x.shape[1]
+    q, k, v = attn.project(block.ln1(x))  # (N, nh, n, hd)
+    keys, values = attn.heads(kv[:, 0]), attn.heads(kv[:, 1])  # (N, nh, S, hd), views of kv
+    keys[:, :, -n:], values[:, :, -n:] = k, v
+    if last_only:
+        x, q, mask = x[:, -1:], q[:, :, -1:], mask[:, -1:]
+    x = x + attn.out(F.scaled_dot_product_attention(q, keys, values, attn_mask=mask[:, None]))
+    return conditioned(block, x, block.cross.query(block.ln2(x)), latent_kv)

@@ -18,6 +18,10 @@ Position information: a learned embedding of the absolute timestep (the step
 index within the episode, clamped to ``max_timestep - 1``) is added to both the
 state and the action token of a step, as in Decision Transformer. The official
 LPT code used none (all position ids were zero).
+
+This file is the model. Its fast paths compute the same numbers elsewhere, each behind an equality test:
+the KV-cache acting step in :mod:`.cache`, the likelihood's z-independent prefix and the dropout in
+:mod:`.fastpaths`, the window-attention kernels in :mod:`.attention`.
 """
 from __future__ import annotations
 
@@ -28,54 +32,23 @@ import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from .attention import flex_attention_available, flex_window_attention, sliding_window_attention, sliding_window_mask
+from .attention import flex_attention_available, flex_window_attention, sliding_window_attention
+from .fastpaths import MaskDropout, prefix_log_prob_fn
 
 __all__ = ["TrajectoryGenerator", "make_trajectory_generator"]
 
 ATTENTION_BACKENDS = ("auto", "blocked", "flex")
 
 
-class _MaskDropout(torch.autograd.Function):
-    """``F.dropout(x, p, training=True)`` on the CPU, bit for bit (the same ``bernoulli_`` draw, the same
-    values in the forward and the backward), keeping a bool mask for the backward where ATen's CPU dropout
-    keeps its float one: 1 byte per element instead of 4 (at batch 16, T = 1000, 70 MB less of a
-    training step's autograd graph)."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, p: float) -> torch.Tensor:
-        noise = torch.empty_like(x).bernoulli_(1 - p)
-        ctx.p = p
-        ctx.save_for_backward(noise.bool())
-        return x * noise.div_(1 - p)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        (keep,) = ctx.saved_tensors
-        return grad * keep.to(grad.dtype).div_(1 - ctx.p), None
-
-
-def _dropout(drop: nn.Dropout, x: torch.Tensor) -> torch.Tensor:
-    """``drop(x)``: without the module call where it is the identity (eval mode: a KV-cache acting step
-    would otherwise spend ~7 module calls, ~10 us each, on it), and with a bool mask for the backward
-    on the CPU (:class:`_MaskDropout`; CUDA's fused dropout keeps one already)."""
-    if not drop.training:
-        return x
-    if x.is_cuda or drop.inplace or not 0 < drop.p < 1 or not torch.is_grad_enabled() or not x.requires_grad:
-        return drop(x)
-    return _MaskDropout.apply(x, drop.p)
-
-
 class _SelfAttention(nn.Module):
-    """Windowed causal self-attention in three steps, :meth:`project` (tokens -> heads), :meth:`attend`
-    (heads -> heads) and :meth:`out` (heads -> tokens): ``forward`` runs them in a row over a sequence,
-    the KV-cache step (:meth:`_Block.step`) puts its cached keys and values between the first two."""
+    """Causal self-attention over the last ``window`` steps (the rule of :mod:`.attention`)."""
 
     def __init__(self, hidden: int, n_heads: int, window: int, dropout: float, backend: str = "auto"):
         super().__init__()
         self.n_heads, self.window, self.backend = n_heads, window, backend
         self.qkv = nn.Linear(hidden, 3 * hidden)
         self.proj = nn.Linear(hidden, hidden)
-        self.drop = nn.Dropout(dropout)
+        self.drop = MaskDropout(dropout)
 
     def heads(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, L, h) -> (B, nh, L, hd)``, a view."""
@@ -86,31 +59,16 @@ class _SelfAttention(nn.Module):
         """Queries, keys and values of the (normalised) tokens ``x`` ``(B, L, h)``: each ``(B, nh, L, hd)``."""
         return tuple(map(self.heads, self.qkv(x).chunk(3, dim=-1)))
 
-    def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None,
-               state_only: bool = False) -> torch.Tensor:
-        """``(B, nh, Lq, hd)``: ``q`` attends to ``k, v`` ``(B, nh, Lk, hd)``.
-
-        ``mask`` ``None``: ``q, k, v`` are one sequence and the sliding-window rule applies (flex_attention
-        or the blocked kernel); otherwise an explicit mask, boolean or additive, broadcast to
-        ``(B, nh, Lq, Lk)`` (left-padded windows, the KV-cache step). ``state_only``: only the queries
-        at the state (even) tokens.
-        """
-        if mask is None and self._flex(q):
-            return flex_window_attention(q, k, v, self.window, state_queries=state_only)
-        if mask is None:
-            return sliding_window_attention(q, k, v, self.window, state_queries=state_only)
-        if state_only:
-            q, mask = q[:, :, 0::2], mask[..., 0::2, :]
-        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-
     def out(self, y: torch.Tensor) -> torch.Tensor:
         """``(B, nh, L, hd) -> (B, L, h)``: heads merged, output projection, dropout."""
         B, nh, L, hd = y.shape
-        return _dropout(self.drop, self.proj(y.transpose(1, 2).reshape(B, L, nh * hd)))
+        return self.drop(self.proj(y.transpose(1, 2).reshape(B, L, nh * hd)))
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, state_only: bool = False) -> torch.Tensor:
-        """``(B, L, h) -> (B, L, h)`` (``(B, ceil(L / 2), h)`` with ``state_only``): the three steps in a row."""
-        return self.out(self.attend(*self.project(x), mask, state_only))
+    def forward(self, x: torch.Tensor, state_only: bool = False) -> torch.Tensor:
+        """``(B, L, h) -> (B, L, h)``; ``state_only``: the state (even) tokens' outputs only, ``(B, ceil(L / 2), h)``."""
+        q, k, v = self.project(x)  # (B, nh, L, hd)
+        attend = flex_window_attention if self._flex(x) else sliding_window_attention
+        return self.out(attend(q, k, v, self.window, state_queries=state_only))
 
     def _flex(self, x: torch.Tensor) -> bool:
         """flex_attention for this input: ``"flex"`` always, ``"auto"`` on CUDA, ``"blocked"`` never."""
@@ -118,7 +76,7 @@ class _SelfAttention(nn.Module):
 
 
 class _CrossAttention(nn.Module):
-    """Tokens attend to the latent tokens; K/V of ``z`` are computed once per forward."""
+    """Tokens attend to the latent tokens of ``z`` (no mask: every token sees the whole plan)."""
 
     def __init__(self, hidden: int, n_heads: int, dropout: float):
         super().__init__()
@@ -126,39 +84,32 @@ class _CrossAttention(nn.Module):
         self.q = nn.Linear(hidden, hidden)
         self.kv = nn.Linear(hidden, 2 * hidden)
         self.proj = nn.Linear(hidden, hidden)
-        self.drop = nn.Dropout(dropout)
-
-    def latent_kv(self, z: torch.Tensor) -> torch.Tensor:
-        """``(B, n_z, h) -> (B, 2, n_z, h)``: keys and values of the latent tokens."""
-        B, n_z, h = z.shape
-        return self.kv(z).view(B, n_z, 2, h).transpose(1, 2)
+        self.drop = MaskDropout(dropout)
 
     def query(self, x: torch.Tensor) -> torch.Tensor:
         """``(B, L, h) -> (B, nh, L, hd)``: the queries of the (normalised) tokens ``x``."""
         B, L, h = x.shape
         return self.q(x).view(B, L, self.n_heads, h // self.n_heads).transpose(1, 2)
 
-    def forward(self, x: torch.Tensor, z: torch.Tensor | None = None, kv: torch.Tensor | None = None,
-                q: torch.Tensor | None = None) -> torch.Tensor:
-        """``x`` ``(B, L, h)`` attends to the latent tokens ``z``, or to their precomputed ``kv`` ``(B, 2, n_z, h)``;
-        ``q``: the precomputed :meth:`query` of ``x`` (``x`` is then not read but for its shape)."""
-        B, L, h = x.shape
-        nh, hd = self.n_heads, h // self.n_heads
-        q = self.query(x) if q is None else q  # (B, nh, L, hd)
-        kv = self.latent_kv(z) if kv is None else kv
+    def latent_kv(self, zt: torch.Tensor) -> torch.Tensor:
+        """``(B, n_z, h) -> (B, 2, n_z, h)``: keys and values of the latent tokens."""
+        B, n_z, h = zt.shape
+        return self.kv(zt).view(B, n_z, 2, h).transpose(1, 2)
+
+    def attend(self, q: torch.Tensor, kv: torch.Tensor) -> torch.Tensor:
+        """Queries ``(B, nh, L, hd)`` against the latent keys/values ``(B, 2, n_z, h)``: ``(B, L, h)``."""
+        B, nh, L, hd = q.shape
         k, v = (t.view(B, -1, nh, hd).transpose(1, 2) for t in kv.unbind(1))  # (B, nh, n_z, hd)
         y = F.scaled_dot_product_attention(q, k, v)  # (B, nh, L, hd)
-        return _dropout(self.drop, self.proj(y.transpose(1, 2).reshape(B, L, h)))
+        return self.drop(self.proj(y.transpose(1, 2).reshape(B, L, nh * hd)))
+
+    def forward(self, x: torch.Tensor, zt: torch.Tensor) -> torch.Tensor:
+        """``x`` ``(B, L, h)`` attends to the latent tokens ``zt`` ``(B, n_z, h)``: ``(B, L, h)``."""
+        return self.attend(self.query(x), self.latent_kv(zt))
 
 
 class _Block(nn.Module):
-    """``x + SelfAttn(ln1(x))``, then ``+ CrossAttn(ln2(x), z)``, then ``+ MLP(ln3(x))``.
-
-    Two ways through the self-attention, one wiring: :meth:`self_attend` over a whole sequence
-    (training, the prefix of :meth:`TrajectoryGenerator.log_prob_fn`, the acting window) and
-    :meth:`step` for the newest tokens against cached keys/values (the KV cache); both go on
-    through :meth:`condition`.
-    """
+    """``x + SelfAttn(ln1(x))``, then ``+ CrossAttn(ln2(x), z)``, then ``+ MLP(ln3(x))``."""
 
     def __init__(self, hidden: int, n_heads: int, window: int, dropout: float, backend: str = "auto"):
         super().__init__()
@@ -166,55 +117,15 @@ class _Block(nn.Module):
         self.attn = _SelfAttention(hidden, n_heads, window, dropout, backend)
         self.cross = _CrossAttention(hidden, n_heads, dropout)
         self.mlp = nn.Sequential(
-            nn.Linear(hidden, 4 * hidden), nn.ReLU(), nn.Linear(4 * hidden, hidden), nn.Dropout(dropout)
+            nn.Linear(hidden, 4 * hidden), nn.ReLU(), nn.Linear(4 * hidden, hidden), MaskDropout(dropout)
         )
 
-    def self_attend(self, x: torch.Tensor, token_valid: torch.Tensor | None = None,
-                    state_only: bool = False) -> torch.Tensor:
-        """The z-independent half: ``x + attn(ln1(x))``; ``(B, L, h)`` (``(B, ceil(L / 2), h)`` with ``state_only``).
-
-        ``token_valid`` ``(B, L)``: left-padded windows (acting), padded tokens hidden as keys.
-        """
-        mask = None if token_valid is None else sliding_window_mask(x.shape[1], self.attn.window, x.device, token_valid)
-        return (x[:, 0::2] if state_only else x) + self.attn(self.ln1(x), mask, state_only)
-
-    def step(self, x: torch.Tensor, kv: torch.Tensor, mask: torch.Tensor, latent_kv: torch.Tensor,
-             last_only: bool = False) -> torch.Tensor:
-        """The block on the ``n`` newest tokens ``x`` ``(N, n, h)``, against cached keys and values.
-
-        Args:
-            kv: ``(N, 2, S, h)`` keys, values: the first ``S - n`` slots hold the cached tokens'; the
-                new tokens' are written into the last ``n`` (in place).
-            mask: ``(N, n, S)`` additive (0 / -inf), which slots each new token sees.
-            latent_kv: ``(N, 2, n_z, h)``, the plan's :meth:`_CrossAttention.latent_kv`.
-            last_only: evaluate only the newest token (the last layer: the others only leave keys).
-
-        Returns:
-            ``(N, n, h)``, or ``(N, 1, h)`` with ``last_only``.
-        """
-        n = x.shape[1]
-        q, k, v = self.attn.project(self.ln1(x))  # (N, nh, n, hd)
-        keys, values = self.attn.heads(kv[:, 0]), self.attn.heads(kv[:, 1])  # (N, nh, S, hd), views of kv
-        keys[:, :, -n:], values[:, :, -n:] = k, v
-        if last_only:
-            x, q, mask = x[:, -1:], q[:, :, -1:], mask[:, -1:]
-        x = x + self.attn.out(self.attn.attend(q, keys, values, mask[:, None]))
-        return self.condition(x, None, latent_kv)
-
-    def condition(self, x: torch.Tensor, z: torch.Tensor | None, latent_kv: torch.Tensor | None = None,
-                  query: torch.Tensor | None = None) -> torch.Tensor:
-        """Cross-attention to the latent tokens ``z`` ``(B, n_z, h)`` (or their ``latent_kv``), then the MLP.
-
-        ``query``: ``cross.query(ln2(x))``, precomputed (``x`` does not depend on ``z`` in the first layer: see
-        :meth:`TrajectoryGenerator.log_prob_fn`).
-        """
-        x = x + self.cross(x if query is not None else self.ln2(x), z, latent_kv, query)
-        fc1, relu, fc2, drop = self.mlp
-        return x + _dropout(drop, fc2(relu(fc1(self.ln3(x)))))
-
-    def forward(self, x: torch.Tensor, z: torch.Tensor, token_valid: torch.Tensor | None = None,
-                state_only: bool = False) -> torch.Tensor:
-        return self.condition(self.self_attend(x, token_valid, state_only), z)
+    def forward(self, x: torch.Tensor, zt: torch.Tensor, state_only: bool = False) -> torch.Tensor:
+        """``x`` ``(B, L, h)``, latent tokens ``zt`` ``(B, n_z, h)``; ``state_only``: the state tokens' outputs only
+        (the last block: actions are read there, its action tokens only serve as keys), ``(B, ceil(L / 2), h)``."""
+        x = (x[:, 0::2] if state_only else x) + self.attn(self.ln1(x), state_only)
+        x = x + self.cross(self.ln2(x), zt)
+        return x + self.mlp(self.ln3(x))
 
 
 class TrajectoryGenerator(nn.Module):
@@ -228,84 +139,54 @@ class TrajectoryGenerator(nn.Module):
         latent_shape: shape of ``z`` ``(n_latent_tokens, latent_dim)``.
         context_length: ``K``, the finite context in steps (>= 1).
         hidden: embedding size. n_layers, n_heads: Transformer size.
-        discrete: categorical action head over one-hot actions instead of a
-            unit-variance Gaussian.
-        action_low, action_high: bounds; when given (continuous only) the mean
-            is tanh-squashed into them.
+        discrete: categorical action head over one-hot actions instead of a Gaussian.
+        action_low, action_high: bounds; when given (continuous only) the mean is tanh-squashed into them.
         attention_window: one window (steps) for every layer; default: split ``K`` as above.
         max_timestep: size of the timestep embedding table.
-        obs_loc, obs_scale: observation normalisation ``[obs_dim]`` (kept as buffers,
-            so checkpoints carry them).
+        obs_loc, obs_scale: observation normalisation ``[obs_dim]`` (buffers: checkpoints carry them).
         dropout: dropout probability.
-        action_std: standard deviation ``sigma_a`` of the Gaussian action likelihood
-            ``N(mu, sigma_a^2 I)`` (continuous only). 0.5 (default, as :class:`~torchrl_lpt.config.LPTConfig`):
-            near the residual action noise of the data. The paper writes ``I`` (1.0); the official
-            code's energy ``sum (a - mu)^2`` is ``sigma_a^2 = 1/2``. It weighs the trajectory term of
-            the posterior against the prior and the return term: ``1/sigma_a^2`` times the
-            unit-variance gradient. With 1.0 and ``latent_init="gpt"`` the generator learned to ignore
-            ``z`` (docs/model.md).
-        latent_init: initialisation of the ``z`` pathway (``embed_latent`` and every
-            cross-attention's projections). ``"default"`` (default, as the config): PyTorch's default
-            ``nn.Linear`` init, so the cross-attention output starts at the scale of the residual
-            stream and ``z`` has an influence on the actions from the first step. ``"gpt"``:
-            ``N(0, 0.02)`` like every other linear layer (the paper's code), ~1e-3 of the stream.
-        action_token_dropout: during training, the probability that an input action
-            token is replaced by its timestep embedding alone (the action is hidden),
-            independently per step. The past actions are what lets a strong
-            autoregressive decoder predict the next action without the plan; hiding some
-            makes ``z`` carry more. 0 (default) is the paper's model.
-        attention: the windowed self-attention's kernel. ``"auto"`` (default): ``flex_attention``
-            (compiled, block-sparse) on CUDA, the blocked kernel of :mod:`.attention` on the CPU;
-            ``"blocked"`` / ``"flex"``: that one everywhere (flex has no CPU backward in torch 2.13).
-            Acting with the KV cache and left-padded windows use their own dense path either way.
+        action_std: ``sigma_a`` of the Gaussian action likelihood ``N(mu, sigma_a^2 I)`` (continuous only);
+            0.5 (default, as :class:`~torchrl_lpt.config.LPTConfig`) is near the data's residual action
+            noise. The paper writes ``I`` (1.0), the official code's energy ``sum (a - mu)^2`` is
+            ``sigma_a^2 = 1/2``; it weighs the trajectory term of the posterior against the prior and the
+            return term (docs/model.md).
+        latent_init: initialisation of the ``z`` pathway (``embed_latent``, every cross-attention's ``kv``
+            and ``proj``). ``"default"`` (default, as the config): PyTorch's ``nn.Linear`` init, so ``z``
+            moves the actions from the first step; ``"gpt"``: ``N(0, 0.02)`` like every other linear
+            layer (the paper's code), ~1e-3 of the residual stream.
+        action_token_dropout: in training, the probability of hiding an input action token (its timestep
+            embedding stays), per step, so that ``z`` has to carry more. 0 (default): the paper's model.
+        attention: the windowed self-attention's kernel. ``"auto"`` (default): ``flex_attention`` on CUDA,
+            the blocked kernel of :mod:`.attention` on the CPU; ``"blocked"`` / ``"flex"``: that one
+            everywhere (flex has no CPU backward in torch 2.13). The KV-cache step is dense either way.
     """
 
-    def __init__(
-        self,
-        obs_dim: int,
-        action_dim: int,
-        *,
-        latent_shape: Sequence[int] = (4, 32),
-        context_length: int = 32,
-        hidden: int = 128,
-        n_layers: int = 3,
-        n_heads: int = 1,
-        discrete: bool = False,
-        action_low: torch.Tensor | float | None = None,
-        action_high: torch.Tensor | float | None = None,
-        attention_window: int | None = None,
-        max_timestep: int = 1000,
-        obs_loc: torch.Tensor | None = None,
-        obs_scale: torch.Tensor | None = None,
-        dropout: float = 0.1,
-        action_std: float = 0.5,
-        latent_init: str = "default",
-        action_token_dropout: float = 0.0,
-        attention: str = "auto",
-    ):
+    def __init__(self, obs_dim: int, action_dim: int, *, latent_shape: Sequence[int] = (4, 32),
+                 context_length: int = 32, hidden: int = 128, n_layers: int = 3, n_heads: int = 1,
+                 discrete: bool = False, action_low: torch.Tensor | float | None = None,
+                 action_high: torch.Tensor | float | None = None, attention_window: int | None = None,
+                 max_timestep: int = 1000, obs_loc: torch.Tensor | None = None,
+                 obs_scale: torch.Tensor | None = None, dropout: float = 0.1, action_std: float = 0.5,
+                 latent_init: str = "default", action_token_dropout: float = 0.0, attention: str = "auto"):
         super().__init__()
-        if attention not in ATTENTION_BACKENDS:
-            raise ValueError(f"attention must be one of {ATTENTION_BACKENDS}, got {attention!r}")
-        if attention == "flex" and not flex_attention_available():
-            raise ValueError("attention='flex' needs torch.nn.attention.flex_attention (torch >= 2.5)")
-        if not action_std > 0:
-            raise ValueError(f"action_std must be > 0, got {action_std}")
-        if latent_init not in ("gpt", "default"):
-            raise ValueError(f"latent_init must be 'gpt' or 'default', got {latent_init!r}")
-        if not 0 <= action_token_dropout < 1:
-            raise ValueError(f"action_token_dropout must be in [0, 1), got {action_token_dropout}")
+        for ok, problem in [
+            (attention in ATTENTION_BACKENDS, f"attention must be one of {ATTENTION_BACKENDS}, got {attention!r}"),
+            (attention != "flex" or flex_attention_available(),
+             "attention='flex' needs torch.nn.attention.flex_attention (torch >= 2.5)"),
+            (action_std > 0, f"action_std must be > 0, got {action_std}"),
+            (latent_init in ("gpt", "default"), f"latent_init must be 'gpt' or 'default', got {latent_init!r}"),
+            (0 <= action_token_dropout < 1, f"action_token_dropout must be in [0, 1), got {action_token_dropout}"),
+            (context_length >= 1, f"context_length K must be >= 1 step, got {context_length}"),
+            (n_layers >= 1 and hidden % n_heads == 0,
+             f"hidden={hidden} must be divisible by n_heads={n_heads}; n_layers={n_layers} >= 1"),
+            (len(latent_shape) == 2, f"latent_shape must be (n_latent_tokens, latent_dim), got {tuple(latent_shape)}"),
+            (obs_dim >= 1 and action_dim >= 1, f"obs_dim and action_dim must be >= 1, got {obs_dim}, {action_dim}"),
+        ]:
+            if not ok:
+                raise ValueError(problem)
         self.action_std, self.action_token_dropout = float(action_std), float(action_token_dropout)
-        if context_length < 1:
-            raise ValueError(f"context_length K must be >= 1 step, got {context_length}")
-        if n_layers < 1 or hidden % n_heads:
-            raise ValueError(f"hidden={hidden} must be divisible by n_heads={n_heads}; n_layers={n_layers} >= 1")
-        if len(latent_shape) != 2:
-            raise ValueError(f"latent_shape must be (n_latent_tokens, latent_dim), got {tuple(latent_shape)}")
-        if obs_dim < 1 or action_dim < 1:
-            raise ValueError(f"obs_dim and action_dim must be >= 1, got {obs_dim}, {action_dim}")
         self.obs_dim, self.action_dim, self.discrete = obs_dim, action_dim, discrete
-        self.latent_shape = tuple(latent_shape)
-        self.context_length = context_length
+        self.latent_shape, self.context_length, self.max_timestep = tuple(latent_shape), context_length, max_timestep
         if attention_window is not None:
             windows = [attention_window] * n_layers
         else:
@@ -313,7 +194,6 @@ class TrajectoryGenerator(nn.Module):
             windows = [q + 1 + (layer < r) for layer in range(n_layers)]
         self.attention_windows = windows
         self.receptive_field = 1 + sum(w - 1 for w in windows)
-        self.max_timestep = max_timestep
         self.register_buffer("obs_loc", _as_vector(obs_loc, obs_dim, 0.0, "obs_loc"))
         self.register_buffer("obs_scale", _as_vector(obs_scale, obs_dim, 1.0, "obs_scale"))
         self.squash = action_low is not None and action_high is not None and not discrete
@@ -326,10 +206,8 @@ class TrajectoryGenerator(nn.Module):
         self.embed_latent = nn.Linear(latent_shape[1], hidden)
         self.latent_pos = nn.Parameter(torch.zeros(latent_shape[0], hidden))
         self.ln_in = nn.LayerNorm(hidden)
-        self.drop = nn.Dropout(dropout)
-        self.blocks = nn.ModuleList(
-            _Block(hidden, n_heads, w, dropout, attention) for w in windows
-        )
+        self.drop = MaskDropout(dropout)
+        self.blocks = nn.ModuleList(_Block(hidden, n_heads, w, dropout, attention) for w in windows)
         self.ln_out = nn.LayerNorm(hidden)
         self.head = nn.Linear(hidden, action_dim)
         self.apply(_init_weights)
@@ -337,14 +215,13 @@ class TrajectoryGenerator(nn.Module):
             for m in [self.embed_latent, *(m for b in self.blocks for m in (b.cross.kv, b.cross.proj))]:
                 m.reset_parameters()
 
-    # -- pieces shared by the full forward and the KV-cache step ------------
     def embed_tokens(self, observation, action, timestep=None) -> torch.Tensor:
         """Interleaved token embeddings ``(B, 2T, h)``: ``s_1, a_1, s_2, ...`` (timestep ``[B, T]`` or ``[T]`` >= 0,
-        default ``0..T-1``). The full forward and the KV-cache step share it."""
+        default ``0..T-1``)."""
         B, T, _ = observation.shape
         if timestep is None:
             timestep = torch.arange(T, device=observation.device)
-        t_emb = self.embed_timestep(timestep.clamp(max=self.max_timestep - 1))
+        t_emb = self.embed_timestep(timestep.clamp(max=self.max_timestep - 1))  # (B or 1, T, h)
         s = self.embed_state(self.normalize_observation(observation)) + t_emb
         a = self.embed_action(action)
         if self.training and self.action_token_dropout > 0:
@@ -352,7 +229,7 @@ class TrajectoryGenerator(nn.Module):
             a = a * keep
         a = a + t_emb
         x = torch.stack([s, a], dim=2).reshape(B, 2 * T, -1)  # (B, 2T, h)
-        return _dropout(self.drop, self.ln_in(x))
+        return self.drop(self.ln_in(x))
 
     def embed_z(self, z: torch.Tensor) -> torch.Tensor:
         """``[B, n_z, d_z] -> [B, n_z, hidden]`` latent tokens for cross-attention."""
@@ -362,7 +239,7 @@ class TrajectoryGenerator(nn.Module):
 
     def action_output(self, h: torch.Tensor) -> torch.Tensor:
         """The action head: hidden states ``[..., hidden]`` of state tokens -> predictions ``[..., action_dim]``
-        (squashed into the action bounds when the generator has them). The KV-cache step shares it."""
+        (squashed into the action bounds when the generator has them)."""
         out = self.head(self.ln_out(h))
         if self.squash:
             out = self.action_low + (self.action_high - self.action_low) * (torch.tanh(out) + 1) / 2
@@ -373,90 +250,49 @@ class TrajectoryGenerator(nn.Module):
         (also where :class:`~torchrl_lpt.LPTActor`'s ``plan_bank_start_k`` measures how near two starts are)."""
         return (observation - self.obs_loc) / self.obs_scale
 
-    def forward(
-        self,
-        observation: torch.Tensor,
-        action: torch.Tensor,
-        z: torch.Tensor,
-        timestep: torch.Tensor | None = None,
-        valid: torch.Tensor | None = None,
-    ) -> torch.Tensor:
+    def forward(self, observation: torch.Tensor, action: torch.Tensor, z: torch.Tensor,
+                timestep: torch.Tensor | None = None) -> torch.Tensor:
         """Predict every action of a trajectory in one pass.
 
         Args:
             observation: ``[B, T, obs_dim]`` raw observations.
             action: ``[B, T, action_dim]`` (one-hot if discrete); ``a_t`` is only
-                used to predict ``a_{t+1..}``.
+                used to predict ``a_{t+1..}``. Padding goes on the right (causality hides it).
             z: ``[B, n_z, d_z]`` latent plan ``U_alpha(z0)``.
             timestep: ``[B, T]`` or ``[T]`` step indices, default ``0..T-1``.
-            valid: ``[B, T]`` bool, only for *left*-padded windows (acting): padded
-                steps are hidden from every other token. Training batches are
-                right-padded and need none (causality already hides the padding).
 
         Returns:
             ``[B, T, action_dim]``: the Gaussian mean (continuous) or logits (discrete).
         """
         self.validate_inputs(observation, action)
-        x = self.embed_tokens(observation, action, timestep)
-        token_valid = None if valid is None else valid.repeat_interleave(2, dim=1)  # (B, 2T)
-        return self.action_output(self._trunk(x, self.embed_z(z), token_valid))
-
-    def _trunk(self, x, zt, token_valid=None, first_attended: bool = False,
-               first_query: torch.Tensor | None = None) -> torch.Tensor:
-        """Run the blocks; returns the last layer's output at the state tokens ``(B, T, h)``.
-
-        The last block evaluates only the state tokens (actions are read there; its action
-        tokens only serve as keys). ``first_attended``: ``x`` is already
-        ``blocks[0].self_attend(...)``, and ``first_query`` (optional) the first block's
-        cross-attention queries of it (see :meth:`log_prob_fn`).
-        """
+        x = self.embed_tokens(observation, action, timestep)  # (B, 2T, h)
+        zt = self.embed_z(z)  # (B, n_z, h)
         last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            if not (i == 0 and first_attended):
-                x = block.self_attend(x, token_valid, state_only=i == last)
-            x = block.condition(x, zt, query=first_query if i == 0 else None)
-        return x
+            x = block(x, zt, state_only=i == last)  # (B, 2T, h); after the last block (B, T, h)
+        return self.action_output(x)
 
-    def log_prob_fn(self, observation, action, mask=None, action_mask=None):
-        """``z -> log_prob(observation, action, z, mask, action_mask)`` ``[B]`` for a fixed trajectory.
-
-        For the Langevin posterior, which evaluates the same trajectory at several ``z``.
-        What does not depend on ``z`` -- the token embeddings, the first layer's
-        self-attention and its cross-attention queries -- is computed once here, when that is
-        exact: the module is not training (no dropout to redraw) and no parameter would need a
-        gradient through it.
-        """
-        self.validate_inputs(observation, action)
-        cache = not self.training and not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters()))
-        prefix = query = None
-        if cache:
-            x = self.embed_tokens(observation, action)
-            first = self.blocks[0]
-            prefix = first.self_attend(x, state_only=len(self.blocks) == 1)
-            query = first.cross.query(first.ln2(prefix))  # (B, nh, L, hd)
-
-        def log_prob(z: torch.Tensor) -> torch.Tensor:
-            if prefix is None:
-                return self.log_prob(observation, action, z, mask, action_mask)
-            pred = self.action_output(self._trunk(prefix, self.embed_z(z), first_attended=True, first_query=query))
-            return self.step_log_prob(pred, action, mask, action_mask).sum(-1)
-
-        return log_prob
-
-    def log_prob(
-        self,
-        observation: torch.Tensor,
-        action: torch.Tensor,
-        z: torch.Tensor,
-        mask: torch.Tensor | None = None,
-        action_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
+    def log_prob(self, observation: torch.Tensor, action: torch.Tensor, z: torch.Tensor,
+                 mask: torch.Tensor | None = None, action_mask: torch.Tensor | None = None) -> torch.Tensor:
         """``sum_t log p_beta(a_t | s_{t-K+1:t}, a_{t-K+1:t-1}, z)`` over valid steps: ``[B]``.
 
         Continuous: Gaussian with std ``action_std`` (constants dropped, i.e. ``-||a - mu||^2 / (2 sigma_a^2)``).
         Discrete: categorical over the logits, restricted to ``action_mask`` when given.
         """
         return self.step_log_prob(self(observation, action, z), action, mask, action_mask).sum(-1)
+
+    def log_prob_fn(self, observation, action, mask=None, action_mask=None):
+        """``z -> log_prob(observation, action, z, mask, action_mask)`` ``[B]`` for a fixed trajectory.
+
+        For the Langevin posterior, which evaluates the same trajectory at several ``z``. What does not
+        depend on ``z`` is computed once (:func:`~torchrl_lpt.modules.fastpaths.prefix_log_prob_fn`) when
+        that is exact: the module is not training (no dropout to redraw) and no parameter would need a
+        gradient through it.
+        """
+        self.validate_inputs(observation, action)
+        if not self.training and not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())):
+            return prefix_log_prob_fn(self, observation, action, mask, action_mask)
+        return lambda z: self.log_prob(observation, action, z, mask, action_mask)
 
     def step_log_prob(self, pred, action, mask=None, action_mask=None) -> torch.Tensor:
         """Per-step log-likelihood ``[B, T]`` of ``action`` under predictions ``pred``; padding is 0."""
@@ -474,15 +310,11 @@ class TrajectoryGenerator(nn.Module):
         """Raise ``ValueError`` naming the problem if ``observation`` / ``action`` do not fit this generator
         (``[B, T, obs_dim]``, and ``[B, T, action_dim]`` or ``[B, T]`` indices when discrete)."""
         if observation.ndim != 3 or observation.shape[-1] != self.obs_dim:
-            raise ValueError(
-                f"observation must be [B, T, obs_dim={self.obs_dim}], got {tuple(observation.shape)}"
-            )
+            raise ValueError(f"observation must be [B, T, obs_dim={self.obs_dim}], got {tuple(observation.shape)}")
         if action.shape[:-1] != observation.shape[:-1] or action.shape[-1] != self.action_dim:
             kind = "one-hot n_actions" if self.discrete else "action_dim"
-            raise ValueError(
-                f"action must be [B, T, {kind}={self.action_dim}] matching observation "
-                f"{tuple(observation.shape)}, got {tuple(action.shape)}"
-            )
+            raise ValueError(f"action must be [B, T, {kind}={self.action_dim}] matching observation "
+                             f"{tuple(observation.shape)}, got {tuple(action.shape)}")
 
 
 def _as_vector(value, dim: int, default: float, name: str) -> torch.Tensor:
@@ -504,16 +336,8 @@ def _init_weights(m: nn.Module) -> None:
         nn.init.normal_(m.weight, std=0.02)
 
 
-def make_trajectory_generator(
-    obs_dim: int,
-    action_dim: int,
-    *,
-    in_keys: Sequence[str] = ("observation", "action", "z"),
-    out_key: str = "action_pred",
-    **kwargs,
-) -> TensorDictModule:
+def make_trajectory_generator(obs_dim: int, action_dim: int, *, in_keys: Sequence[str] = ("observation", "action", "z"),
+                              out_key: str = "action_pred", **kwargs) -> TensorDictModule:
     """:class:`TrajectoryGenerator` as a ``TensorDictModule``: ``(observation, action, z) -> action_pred``."""
-    return TensorDictModule(
-        TrajectoryGenerator(obs_dim, action_dim, **kwargs), in_keys=list(in_keys), out_keys=[out_key]
-    )
-
+    return TensorDictModule(TrajectoryGenerator(obs_dim, action_dim, **kwargs), in_keys=list(in_keys),
+                            out_keys=[out_key])
