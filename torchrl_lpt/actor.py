@@ -69,8 +69,8 @@ class LPTActor(TensorDictModuleBase):
     their windows: give each batch its own actor (they may share the modules) to keep the
     cache.
 
-    Acting needs the generator's incremental interface (the KV cache, or a left-padded
-    window with absolute timesteps), which keys cannot carry: ``trajectory_generator``
+    Acting needs the generator's incremental interface (the KV cache, or a window with
+    absolute timesteps), which keys cannot carry: ``trajectory_generator``
     must be a ``TensorDictModule`` around a :class:`~torchrl_lpt.modules.TrajectoryGenerator`.
     The return head is called by keys (any ``TensorDictModuleBase``, see
     :func:`~torchrl_lpt.langevin.plan_log_prob`).
@@ -148,7 +148,7 @@ class LPTActor(TensorDictModuleBase):
                             "modules)")
         if not (isinstance(trajectory_generator, TensorDictModule) and hasattr(trajectory_generator.module, "blocks")):
             raise TypeError(
-                "LPTActor acts through the generator's incremental interface (KV cache, left-padded window with "
+                "LPTActor acts through the generator's incremental interface (KV cache, window with "
                 "absolute timesteps), which keys cannot carry: trajectory_generator must be a TensorDictModule "
                 f"around a TrajectoryGenerator, got {type(trajectory_generator).__name__}; transform observations "
                 "in the env instead")

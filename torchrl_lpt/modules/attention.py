@@ -57,23 +57,14 @@ __all__ = [
 ]
 
 
-def sliding_window_mask(num_tokens: int, window: int, device=None,
-                        key_valid: torch.Tensor | None = None) -> torch.Tensor:
-    """Dense ``[L, L]`` boolean mask (True = may attend) of the rule above.
-
-    This is the O(L^2) reference; the blocked kernel never builds it. ``key_valid`` ``[B, L]``
-    (left-padded windows, acting) also hides the padded keys: ``[B, 1, L, L]``. A padded query
-    still sees itself, so that no row is empty (an empty row gives NaN).
-    """
+def sliding_window_mask(num_tokens: int, window: int, device=None) -> torch.Tensor:
+    """Dense ``[L, L]`` boolean mask (True = may attend) of the rule above: the O(L^2) reference, which the
+    blocked kernel never builds."""
     idx = torch.arange(num_tokens, device=device)
     steps = idx // 2
     causal = idx[None, :] <= idx[:, None]
     in_window = steps[None, :] > steps[:, None] - window
-    mask = causal & in_window
-    if key_valid is not None:
-        eye = torch.eye(num_tokens, dtype=torch.bool, device=device)
-        mask = mask & (key_valid[:, None, None, :] | eye)
-    return mask
+    return causal & in_window
 
 
 @functools.lru_cache(maxsize=64)

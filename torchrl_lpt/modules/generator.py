@@ -145,15 +145,12 @@ class TrajectoryGenerator(nn.Module):
         max_timestep: size of the timestep embedding table.
         obs_loc, obs_scale: observation normalisation ``[obs_dim]`` (buffers: checkpoints carry them).
         dropout: dropout probability.
-        action_std: ``sigma_a`` of the Gaussian action likelihood ``N(mu, sigma_a^2 I)`` (continuous only);
-            0.5 (default, as :class:`~torchrl_lpt.config.LPTConfig`) is near the data's residual action
-            noise. The paper writes ``I`` (1.0), the official code's energy ``sum (a - mu)^2`` is
-            ``sigma_a^2 = 1/2``; it weighs the trajectory term of the posterior against the prior and the
-            return term (docs/model.md).
-        latent_init: initialisation of the ``z`` pathway (``embed_latent``, every cross-attention's ``kv``
-            and ``proj``). ``"default"`` (default, as the config): PyTorch's ``nn.Linear`` init, so ``z``
-            moves the actions from the first step; ``"gpt"``: ``N(0, 0.02)`` like every other linear
-            layer (the paper's code), ~1e-3 of the residual stream.
+        action_std: ``sigma_a`` of the Gaussian action likelihood ``N(mu, sigma_a^2 I)`` (continuous only):
+            0.5 (default, as :class:`~torchrl_lpt.config.LPTConfig`); the paper writes 1.0, the official
+            code's energy ``sum (a - mu)^2`` is 1/2 (docs/model.md).
+        latent_init: init of the ``z`` pathway (``embed_latent``, every cross-attention's ``kv``, ``proj``):
+            ``"default"`` (default, as the config): ``nn.Linear``'s, so ``z`` moves the actions from the
+            first step; ``"gpt"``: ``N(0, 0.02)`` like every other layer (the paper's code).
         action_token_dropout: in training, the probability of hiding an input action token (its timestep
             embedding stays), per step, so that ``z`` has to carry more. 0 (default): the paper's model.
         attention: the windowed self-attention's kernel. ``"auto"`` (default): ``flex_attention`` on CUDA,
@@ -224,9 +221,8 @@ class TrajectoryGenerator(nn.Module):
         t_emb = self.embed_timestep(timestep.clamp(max=self.max_timestep - 1))  # (B or 1, T, h)
         s = self.embed_state(self.normalize_observation(observation)) + t_emb
         a = self.embed_action(action)
-        if self.training and self.action_token_dropout > 0:
-            keep = torch.rand(B, T, 1, device=a.device) >= self.action_token_dropout
-            a = a * keep
+        if self.training and self.action_token_dropout > 0:  # hide some actions: z has to carry more
+            a = a * (torch.rand(B, T, 1, device=a.device) >= self.action_token_dropout)
         a = a + t_emb
         x = torch.stack([s, a], dim=2).reshape(B, 2 * T, -1)  # (B, 2T, h)
         return self.drop(self.ln_in(x))
@@ -282,13 +278,10 @@ class TrajectoryGenerator(nn.Module):
         return self.step_log_prob(self(observation, action, z), action, mask, action_mask).sum(-1)
 
     def log_prob_fn(self, observation, action, mask=None, action_mask=None):
-        """``z -> log_prob(observation, action, z, mask, action_mask)`` ``[B]`` for a fixed trajectory.
-
-        For the Langevin posterior, which evaluates the same trajectory at several ``z``. What does not
-        depend on ``z`` is computed once (:func:`~torchrl_lpt.modules.fastpaths.prefix_log_prob_fn`) when
-        that is exact: the module is not training (no dropout to redraw) and no parameter would need a
-        gradient through it.
-        """
+        """``z -> log_prob(observation, action, z, mask, action_mask)`` ``[B]`` for a fixed trajectory (the
+        Langevin posterior evaluates it at several ``z``). What does not depend on ``z`` is computed once
+        (:func:`~torchrl_lpt.modules.fastpaths.prefix_log_prob_fn`) where that is exact: the module is not
+        training (no dropout to redraw) and no parameter would need a gradient through it."""
         self.validate_inputs(observation, action)
         if not self.training and not (torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())):
             return prefix_log_prob_fn(self, observation, action, mask, action_mask)
@@ -318,14 +311,10 @@ class TrajectoryGenerator(nn.Module):
 
 
 def _as_vector(value, dim: int, default: float, name: str) -> torch.Tensor:
-    if value is None:
-        return torch.full((dim,), default)
-    value = torch.as_tensor(value, dtype=torch.float32).flatten()
-    if value.numel() == 1:
-        value = value.expand(dim).clone()
-    if value.numel() != dim:
+    value = torch.full((dim,), default) if value is None else torch.as_tensor(value, dtype=torch.float32).flatten()
+    if value.numel() not in (1, dim):
         raise ValueError(f"{name} must have {dim} entries, got {value.numel()}")
-    return value.clone()
+    return value.expand(dim).clone()
 
 
 def _init_weights(m: nn.Module) -> None:

@@ -39,7 +39,10 @@ class _Mish(torch.autograd.Function):
     16 envs (20 Langevin steps through the UNet) takes 1.40-1.47x the CPU time with
     ``F.mish`` for the hopper latent ``(4, 128)`` and 1.06-1.10x for the small profile's
     ``(4, 16)``; in a training step, where the prior is a small part, the two are
-    within noise (0.94-1.08x): it is kept for planning. Not twice
+    within noise (0.94-1.08x): it is kept for planning. Measured again side by side (one process,
+    alternating, 1 thread, a loaded machine; 2026-12-21): planning 16 envs 1.46x the CPU time with
+    ``F.mish`` (1.25-1.66x per round), a hopper training step (batch 4, T = 1000) 0.93x (0.82-1.03x,
+    noise). Not twice
     differentiable (nothing in the package needs that). Its equality tests are in
     ``tests/core/test_fastpaths.py``.
     """
