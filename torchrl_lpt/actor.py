@@ -1,14 +1,15 @@
 """``LPTActor``: plan ``z`` once per episode (Algorithm 2), then act with a rolling window of ``K`` steps."""
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import secrets
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
-from torchrl.data import Unbounded
+from torchrl.data import Bounded, Composite, OneHot, Unbounded
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from .langevin import OFFICIAL_LANGEVIN_STEP, PLAN_LANGEVIN_STEPS, eval_mode, infer_plan
@@ -27,13 +28,26 @@ EPISODE_KEY = "lpt_episode"  # which episode the actor's own KV cache holds for 
 class LPTActor(TensorDictModuleBase):
     """Plans a latent ``z ~ p(z0 | y)^w`` at each episode start and acts with ``p_beta``.
 
-    Per-env state travels in the tensordict (as recurrent states do in TorchRL):
-    ``lpt_z0`` / ``lpt_z`` (the plan), ``lpt_obs`` / ``lpt_action`` (the last
-    ``K - 1`` steps, oldest first) and ``lpt_step`` (steps taken). Add
-    :meth:`make_tensordict_primer` and ``InitTracker()`` to the env: an env whose
+    **State in the rollout.** Per-env state travels in the tensordict (as recurrent states do in
+    TorchRL), read at the root and written under ``"next"`` (:attr:`state_keys`, specs in
+    :meth:`state_specs`):
+
+    * ``lpt_z0`` / ``lpt_z`` ``[*latent_shape]``: the plan ``z0`` and its latent ``z = U(z0)``,
+      made at the episode start and carried unchanged to its end (or to a replan);
+    * ``lpt_obs`` ``[K - 1, obs_dim]`` / ``lpt_action`` ``[K - 1, action_dim]``: the last ``K - 1``
+      generator inputs, oldest first (with an observation encoder in front of the generator,
+      the encoded observations);
+    * ``lpt_step`` ``[1]`` int64: steps taken in the episode (the window's valid length and the
+      generator's timestep);
+    * ``lpt_episode`` ``[1]`` int64 (actor-held KV cache only): which episode the actor's cache
+      row holds; or ``lpt_kv`` / ``lpt_zkv`` with ``kv_cache_in_rollout=True`` (the cache itself).
+
+    Add :meth:`make_tensordict_primer` and ``InitTracker()`` to the env: an env whose
     ``is_init`` is True is (re)planned and its window cleared, the others keep theirs.
     Because the generator's receptive field is exactly ``K`` steps, acting from
-    this window reproduces the training-time predictions exactly.
+    this window reproduces the training-time predictions exactly. :attr:`spec` is the
+    ``Composite`` of what the actor writes (the action, bounded as the generator's, and the
+    next state), as TorchRL actors expose.
 
     **Target return.** ``y`` is read, per env, from the tensordict's ``target_return``
     key when it is there (TorchRL's ``TargetReturn`` transform writes it; the value at the
@@ -71,15 +85,22 @@ class LPTActor(TensorDictModuleBase):
     keeps the old layout: the cache travels in the tensordict as ``lpt_kv`` / ``lpt_zkv``
     (needed to act one actor on several env batches in turn).
 
-    Acting needs the generator's incremental interface (the KV cache, or a left-padded
-    window with absolute timesteps), which keys cannot carry: ``trajectory_generator``
-    must be a ``TensorDictModule`` around a :class:`~torchrl_lpt.modules.TrajectoryGenerator`.
-    The return head is called by keys (any ``TensorDictModuleBase``, see
+    **The generator the loss takes.** Acting needs the generator's incremental interface (the
+    KV cache, or a left-padded window with absolute timesteps), which keys cannot carry: the
+    generator is a ``TensorDictModule`` around a :class:`~torchrl_lpt.modules.TrajectoryGenerator`,
+    or -- as :class:`~torchrl_lpt.LPTLoss` takes it -- a ``TensorDictSequential`` whose last
+    module is one, the modules in front (an observation encoder, a normalisation) being
+    per-step maps of the env's entries: the actor runs them on each step's tensordict and
+    acts on what the generator reads (its first in-key, written to the tensordict too). As
+    in the loss, a front module's in-key ``"observation"`` / ``"action_mask"`` that the
+    tensordict lacks reads the remapped key (``set_keys(observation=...)``). The return
+    head is called by keys (any ``TensorDictModuleBase``, see
     :func:`~torchrl_lpt.langevin.plan_log_prob`).
 
     Args:
         prior: ``TensorDictModule`` ``z0 -> z``.
-        trajectory_generator: ``TensorDictModule`` wrapping a :class:`~torchrl_lpt.modules.TrajectoryGenerator`.
+        trajectory_generator: ``TensorDictModule`` wrapping a :class:`~torchrl_lpt.modules.TrajectoryGenerator`,
+            or a ``TensorDictSequential`` ending with one (see above).
         return_head: ``z -> return_pred`` by keys, e.g. :func:`~torchrl_lpt.modules.make_return_head`.
 
     Keyword Args:
@@ -107,8 +128,47 @@ class LPTActor(TensorDictModuleBase):
         kv_cache_in_rollout: keep that cache in the tensordict (``lpt_kv``, ``lpt_zkv``) rather
             than in the actor. Default False.
         observation_key, action_key, action_mask_key, target_return_key, is_init_key, replan_key: env
-            keys (nested keys fine; also :meth:`set_keys`).
+            keys (nested keys fine; also :meth:`set_keys`, :attr:`tensor_keys`).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_lpt import LPTActor
+        >>> from torchrl_lpt.modules import make_prior, make_return_head, make_trajectory_generator
+        >>> latent = (2, 8)
+        >>> actor = LPTActor(make_prior(latent, "mlp", hidden=8), make_trajectory_generator(3, 1,
+        ...     latent_shape=latent, context_length=4, hidden=16, n_layers=1, n_heads=1, max_timestep=32),
+        ...     make_return_head(latent), target_return=1.0, langevin_steps=2)
+        >>> actor.set_keys(observation=("agent", "obs"))  # doctest: +ELLIPSIS
+        LPTActor(...)
+        >>> td = actor(TensorDict({("agent", "obs"): torch.randn(2, 3), "is_init": torch.ones(2, 1, dtype=torch.bool)}, [2]))
+        >>> td["action"].shape, td["next", "lpt_step"].view(-1).tolist()
+        (torch.Size([2, 1]), [1, 1])
     """
+
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        """Env keys read and written by the actor (change them with ``actor.set_keys(...)``).
+
+        Attributes:
+            observation: the env's observation ``[N, obs_dim]`` (with modules in front of the
+                generator: what they read as ``"observation"``). Defaults to ``"observation"``.
+            action: where the action ``[N, action_dim]`` is written (one-hot for discrete). Defaults to ``"action"``.
+            action_mask: ``[N, n]`` legal discrete actions, optional. Defaults to ``"action_mask"``.
+            target_return: per-env ``y`` (TorchRL's ``TargetReturn``), optional. Defaults to ``"target_return"``.
+            is_init: ``[N, 1]`` bool, True at an episode start (``InitTracker``). Defaults to ``"is_init"``.
+            replan: ``[N]`` bool, optional: a new plan, same episode. Defaults to ``"lpt_replan"``.
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        action_mask: NestedKey = "action_mask"
+        target_return: NestedKey = "target_return"
+        is_init: NestedKey = "is_init"
+        replan: NestedKey = "lpt_replan"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
 
     def __init__(
         self,
@@ -138,12 +198,7 @@ class LPTActor(TensorDictModuleBase):
         kv_cache_in_rollout: bool = False,
     ):
         super().__init__()
-        if not (isinstance(trajectory_generator, TensorDictModule) and hasattr(trajectory_generator.module, "blocks")):
-            raise TypeError(
-                "LPTActor acts through the generator's incremental interface (KV cache, left-padded window with "
-                "absolute timesteps), which keys cannot carry: trajectory_generator must be a TensorDictModule "
-                f"around a TrajectoryGenerator, got {type(trajectory_generator).__name__}; transform observations "
-                "in the env instead")
+        self._front = _split_generator(trajectory_generator)
         self.prior, self.trajectory_generator, self.return_head = prior, trajectory_generator, return_head
         self._z0_key = single_in_key(prior, "prior")
         self._latent_key = latent_key(prior, trajectory_generator, "trajectory_generator")
@@ -173,31 +228,74 @@ class LPTActor(TensorDictModuleBase):
         self._window = RollingWindow("LPTActor", self.state_specs(), windows=("lpt_obs", "lpt_action"), step="lpt_step")
         self._rows = None  # the actor-held KV cache: (kv [N, ...], zkv [N, ...], episode id [N], its step [N])
         self._episodes = itertools.count(secrets.randbits(40) << 20)  # ids unlikely to clash across actors
-        self._keys = dict(observation=observation_key, action=action_key, action_mask=action_mask_key,
-                          target_return=target_return_key, is_init=is_init_key, replan=replan_key)
+        self.tensor_keys = self._AcceptedKeys(
+            observation=observation_key, action=action_key, action_mask=action_mask_key,
+            target_return=target_return_key, is_init=is_init_key, replan=replan_key)
         self._set_io_keys()
 
     # -- keys ------------------------------------------------------------------
     def set_keys(self, **keys: NestedKey) -> "LPTActor":
-        """Rename env keys: ``observation``, ``action``, ``action_mask``, ``target_return``, ``is_init``, ``replan``."""
-        unknown = sorted(set(keys) - set(self._keys))
+        """Rename env keys (:class:`_AcceptedKeys`): ``observation``, ``action``, ``action_mask``,
+        ``target_return``, ``is_init``, ``replan``; as ``LossModule.set_keys``."""
+        accepted = [f.name for f in dataclasses.fields(self._AcceptedKeys)]
+        unknown = sorted(set(keys) - set(accepted))
         if unknown:
-            raise ValueError(f"LPTActor.set_keys: unknown {unknown}; accepted: {sorted(self._keys)}")
-        self._keys.update(keys)
+            raise ValueError(f"LPTActor.set_keys: unknown {unknown}; accepted: {accepted}")
+        self.tensor_keys = dataclasses.replace(self.tensor_keys, **keys)
         self._set_io_keys()
         return self
 
     def _set_io_keys(self) -> None:
-        k = self._keys
-        self.observation_key, self.action_key, self.action_mask_key = k["observation"], k["action"], k["action_mask"]
-        self.target_return_key, self.is_init_key, self.replan_key = k["target_return"], k["is_init"], k["replan"]
-        self.in_keys = [self.observation_key, self.is_init_key, *self.state_keys]
+        k = self.tensor_keys
+        self.action_key, self.action_mask_key = k.action, k.action_mask
+        self.target_return_key, self.is_init_key, self.replan_key = k.target_return, k.is_init, k.replan
+        if self._front:
+            # the window holds what the generator reads: the front modules' output
+            self.observation_key = self.trajectory_generator.module[-1].in_keys[0]
+            alias = {"observation": k.observation, "action_mask": k.action_mask}
+            produced, env_in = set(), []
+            for m in self._front:
+                env_in += [alias.get(key, key) for key in m.in_keys if key not in produced]
+                produced.update(m.out_keys)
+            self._front_alias = {key: src for key, src in alias.items() if key != src}
+            obs_in = list(dict.fromkeys(env_in))
+        else:
+            self.observation_key, obs_in = k.observation, [k.observation]
+        self.in_keys = [*obs_in, self.is_init_key, *self.state_keys]
         self.out_keys = [self.action_key, *[("next", s) for s in self.state_keys]]
 
     @property
+    def spec(self) -> Composite:
+        """What the actor writes: the action (``Bounded`` by the generator's bounds when it squashes,
+        ``OneHot`` for discrete actions, else ``Unbounded``) and the next state (:meth:`state_specs`)."""
+        gen = self.generator
+        dtype = gen.action_low.dtype
+        if gen.discrete:
+            action = OneHot(gen.action_dim, dtype=dtype)
+        elif gen.squash:
+            action = Bounded(gen.action_low.detach().clone(), gen.action_high.detach().clone(),
+                             shape=(gen.action_dim,), dtype=dtype)
+        else:
+            action = Unbounded(shape=(gen.action_dim,), dtype=dtype)
+        return Composite({self.action_key: action, "next": Composite(self.state_specs())})
+
+    def _encode(self, tensordict: TensorDictBase) -> None:
+        """Run the modules in front of the generator on this step's entries; writes the generator's
+        observation (``observation_key``) into ``tensordict``."""
+        td = tensordict.copy()  # shallow: the front's intermediate keys and aliases stay out of the rollout
+        for key, source in self._front_alias.items():
+            if key not in td.keys(True) and source in td.keys(True):
+                td.set(key, td.get(source))
+        for module in self._front:
+            module(td)
+        tensordict.set(self.observation_key, td.get(self.observation_key))
+
+    @property
     def generator(self):
-        """The :class:`~torchrl_lpt.modules.TrajectoryGenerator` the actor steps."""
-        return self.trajectory_generator.module
+        """The :class:`~torchrl_lpt.modules.TrajectoryGenerator` the actor steps (the last module's, with modules
+        in front)."""
+        gen = self.trajectory_generator
+        return (gen.module[-1] if isinstance(gen, TensorDictSequential) else gen).module
 
     def set_target_return(self, target_return) -> None:
         """Change ``y`` (takes effect at the next episode start)."""
@@ -272,6 +370,8 @@ class LPTActor(TensorDictModuleBase):
         # (_plan_for); eval_mode leaves a module already in eval mode alone (no per-step walk of
         # the 124 modules of the UNet prior, no train()/eval() of all of them)
         with eval_mode(self.trajectory_generator):
+            if self._front:
+                self._encode(tensordict)
             return self._act(tensordict)
 
     def _plan_for(self, td: TensorDictBase, obs: torch.Tensor, idx: torch.Tensor, device):
@@ -377,3 +477,24 @@ class LPTActor(TensorDictModuleBase):
             action = pred + gen.action_std * torch.randn_like(pred)
             return torch.maximum(torch.minimum(action, gen.action_high), gen.action_low) if gen.squash else action
         return discrete_action(pred, action_mask, sample)
+
+
+def _split_generator(trajectory_generator) -> list:
+    """The modules in front of the :class:`~torchrl_lpt.modules.TrajectoryGenerator` (``[]`` for a plain
+    ``TensorDictModule`` around one); a ``TypeError`` naming what was given otherwise."""
+    def steps(m):
+        return isinstance(m, TensorDictModule) and hasattr(m.module, "blocks")
+
+    if steps(trajectory_generator):
+        return []
+    if isinstance(trajectory_generator, TensorDictSequential) and len(trajectory_generator.module) \
+            and steps(trajectory_generator.module[-1]):
+        return list(trajectory_generator.module[:-1])
+    last = ""
+    if isinstance(trajectory_generator, TensorDictSequential) and len(trajectory_generator.module):
+        last = f" ending with {type(trajectory_generator.module[-1]).__name__}"
+    raise TypeError(
+        "LPTActor acts through the generator's incremental interface (KV cache, left-padded window with "
+        "absolute timesteps), which keys cannot carry: trajectory_generator must be a TensorDictModule around a "
+        "TrajectoryGenerator, or a TensorDictSequential whose last module is one (per-step modules in front), "
+        f"got {type(trajectory_generator).__name__}{last}")

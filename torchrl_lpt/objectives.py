@@ -1,6 +1,7 @@
 """``LPTLoss``: maximum-likelihood learning of the Latent Plan Transformer (Algorithm 1)."""
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -286,7 +287,8 @@ class LPTLoss(LossModule):
                 "Remap names with loss.set_keys(observation=..., action=..., return_=...)."
             )
         obs, action, y = td.get(k.observation), td.get(k.action), td.get(k.return_)
-        if torch.is_inference_mode_enabled() or obs.is_inference():
+        # (dynamo cannot trace the inference-mode queries; a compiled call checks nothing here)
+        if not torch.compiler.is_compiling() and (torch.is_inference_mode_enabled() or obs.is_inference()):
             where = "called under torch.inference_mode()" if torch.is_inference_mode_enabled() else \
                 "given tensors made under torch.inference_mode()"
             raise RuntimeError(
@@ -409,10 +411,19 @@ class LPTLoss(LossModule):
         batch = self._read(tensordict) if _batch is None else _batch
         B = batch.action.shape[0]
         z_init, steps = self._initial_chains(tensordict, B, batch.action.device)
-        # a host sync, and a torch.compile graph break: the loop length depends on the chains' state
-        n_steps = self.langevin_steps if steps is None else int(steps.max())
         modules = (self.prior, self.trajectory_generator, self.return_head)
-        with eval_mode(*modules), frozen_parameters(*modules):
+        if steps is None:
+            n_steps = self.langevin_steps
+        elif torch.compiler.is_compiling():
+            # no data-dependent loop length in a compiled graph: run the longest, the chains that need
+            # fewer steps are masked (steps_per_sample) and do not move after theirs (the same z0)
+            n_steps = max(self.langevin_steps, self.langevin_steps_persistent)
+        else:
+            n_steps = int(steps.max())  # a host sync: fewer steps when every chain of the batch is warm
+        # freezing the parameters only spares autograd their saved tensors (the sampler differentiates
+        # with respect to z0 alone); dynamo cannot trace requires_grad_ on parameters: not compiled
+        frozen = contextlib.nullcontext() if torch.compiler.is_compiling() else frozen_parameters(*modules)
+        with eval_mode(*modules), frozen:
             return langevin_sample(
                 self._target(batch),
                 z_init,

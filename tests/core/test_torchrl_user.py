@@ -309,7 +309,7 @@ def test_bad_input_names_the_problem():
         write_back_chains(None, TensorDict({"index": torch.arange(2)}, [2]), TensorDict({"z0": torch.zeros(2)}, [2]),
                           z0_key="z0_new")
     with pytest.raises(TypeError, match="TensorDictModule around a TrajectoryGenerator"):
-        LPTActor(make_prior(LATENT), TensorDictSequential(gen), head, target_return=0.0)
+        LPTActor(make_prior(LATENT), TensorDictSequential(gen, head), head, target_return=0.0)  # head last
     actor = _actor(kv_cache_in_rollout=True)
     td = TensorDict({"observation": torch.randn(2, 3), "is_init": torch.tensor([[True], [False]]),
                      "lpt_replan": torch.ones(2, 1, dtype=torch.bool)}, [2])
