@@ -50,7 +50,7 @@ def _timed(fn, repeats: int) -> dict:
     return {"wall_s": statistics.median(wall), "cpu_s": statistics.median(cpu)}
 
 
-def measure(what: str, backend: str | None, threads: int, repeats: int) -> dict:
+def measure(what: str, backend: str | None, threads: int, repeats: int, trace_autograd: bool = False) -> dict:
     """One measurement in this process: ``what`` = "train" or "act", ``backend`` None = eager."""
     import torch
     from tensordict import TensorDict
@@ -60,8 +60,9 @@ def measure(what: str, backend: str | None, threads: int, repeats: int) -> dict:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     cfg = CONFIG
-    if backend is not None:
-        torch._dynamo.config.trace_autograd_ops = True  # the Langevin sampler's autograd.grad, inside the graph
+    if backend is not None and trace_autograd:
+        # the Langevin sampler's autograd.grad inside the graph: fewer breaks (2), a far longer compile
+        torch._dynamo.config.trace_autograd_ops = True
     if what == "train":
         prior, gen, head = build_model(cfg)
         loss = LPTLoss(prior, gen, head, langevin_steps=cfg.langevin_steps,
@@ -101,8 +102,9 @@ def measure(what: str, backend: str | None, threads: int, repeats: int) -> dict:
     return dict(res, first_s=first, graph_breaks=breaks, graphs=graphs)
 
 
-def run_one(what: str, backend: str | None, threads: int, repeats: int, timeout: float) -> dict:
-    spec = json.dumps(dict(what=what, backend=backend, threads=threads, repeats=repeats))
+def run_one(what: str, backend: str | None, threads: int, repeats: int, timeout: float,
+            trace_autograd: bool = False) -> dict:
+    spec = json.dumps(dict(what=what, backend=backend, threads=threads, repeats=repeats, trace_autograd=trace_autograd))
     cmd = [sys.executable, "-m", "benchmarks.bench_compile", "--worker", spec]
     t0 = time.perf_counter()
     try:
@@ -115,17 +117,19 @@ def run_one(what: str, backend: str | None, threads: int, repeats: int, timeout:
 
 
 def table(*, threads: int = 1, quick: bool = False, backend: str = "aot_eager", timeout: float = 300,
-          **_) -> tuple[Table, dict]:
+          what: tuple = ("train", "act"), trace_autograd: bool = False, **_) -> tuple[Table, dict]:
     repeats = 3 if quick else 8
     cols = ["what", "mode", "s per call (wall)", "s per call (CPU)", "first call s", "graph breaks", "graphs",
             "compiled / eager (wall)"]
     t = Table(f"torch.compile vs eager, tiny model ({CONFIG.langevin_steps} Langevin steps, batch {BATCH} x T={T}; "
               f"acting {N_ENVS} envs), {threads} thread(s)", cols)
     raw = {}
-    for what, label in (("train", "training step"), ("act", "action (4 envs)")):
-        eager = run_one(what, None, threads, repeats, timeout)
-        comp = run_one(what, backend, threads, repeats, timeout)
-        raw[what] = {"eager": eager, backend: comp}
+    for name, label in (("train", "training step"), ("act", f"action ({N_ENVS} envs)")):
+        if name not in what:
+            continue
+        eager = run_one(name, None, threads, repeats, timeout)
+        comp = run_one(name, backend, threads, repeats, timeout, trace_autograd)
+        raw[name] = {"eager": eager, backend: comp}
         t.add(label, "eager", eager.get("wall_s", float("nan")), eager.get("cpu_s", float("nan")),
               eager.get("first_s", float("nan")), "-", "-", "-")
         if "wall_s" in comp and "wall_s" in eager:
@@ -148,14 +152,19 @@ def main(argv=None) -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--quick", action="store_true")
     p.add_argument("--timeout", type=float, default=300, help="seconds per measurement process (default 300)")
+    p.add_argument("--only", default="train,act", help="comma-separated subset of train,act")
+    p.add_argument("--trace-autograd", action="store_true",
+                   help="torch._dynamo.config.trace_autograd_ops=True (autograd.grad in the graph)")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.worker:
         spec = json.loads(a.worker)
-        print(json.dumps(measure(spec["what"], spec["backend"], spec["threads"], spec["repeats"])))
+        print(json.dumps(measure(spec["what"], spec["backend"], spec["threads"], spec["repeats"],
+                                 spec.get("trace_autograd", False))))
         return
     info = machine_info(a.threads)
-    t, _ = table(threads=a.threads, quick=a.quick, backend=a.backend, timeout=a.timeout)
+    t, _ = table(threads=a.threads, quick=a.quick, backend=a.backend, timeout=a.timeout,
+                 what=tuple(a.only.split(",")), trace_autograd=a.trace_autograd)
     print(t.text())
     print(f"{info['cpu']}, {info['logical_cpus']} logical CPUs, torch {info['torch']}, load average "
           f"{info['loadavg_1_5_15']} at start, {machine_info(a.threads)['loadavg_1_5_15']} at end")

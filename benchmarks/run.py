@@ -17,17 +17,19 @@ if __package__ in (None, ""):  # `python benchmarks/run.py`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     __package__ = "benchmarks"
 
-from benchmarks import bench_act, bench_kernels, bench_profile, bench_train  # noqa: E402
+from benchmarks import bench_act, bench_compile, bench_kernels, bench_profile, bench_train  # noqa: E402
 from benchmarks.common import HOPPER, HOPPER_SPLIT, TINY, Table, machine_info  # noqa: E402
 
 SECTIONS = ("train", "scaling", "plan_act", "profile", "kernels")
+OPTIONAL = ("compile",)  # run when named in --only: torch.compile against eager (minutes of compiling)
 
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--threads", type=int, default=1, help="torch threads per measurement (default 1)")
     p.add_argument("--quick", action="store_true", help="fewer repeats, no batch-16 dense-explicit, shorter sweeps")
-    p.add_argument("--only", default=",".join(SECTIONS), help=f"comma-separated subset of {SECTIONS}")
+    p.add_argument("--only", default=",".join(SECTIONS),
+                   help=f"comma-separated subset of {SECTIONS + OPTIONAL} (default: {SECTIONS})")
     p.add_argument("--no-malloc-tuning", action="store_true", help="leave glibc malloc at its defaults")
     p.add_argument("--no-dense-scaling", action="store_true",
                    help="skip the dense reference's sweep over T <= 2000 (always skipped with --quick)")
@@ -35,9 +37,9 @@ def main(argv=None) -> dict:
     p.add_argument("--smoke", action="store_true", help="tiny model, in-process: seconds (for the test suite)")
     a = p.parse_args(argv)
     only = set(a.only.split(","))
-    unknown = only - set(SECTIONS)
+    unknown = only - set(SECTIONS + OPTIONAL)
     if unknown:
-        p.error(f"unknown sections {sorted(unknown)}; choose from {SECTIONS}")
+        p.error(f"unknown sections {sorted(unknown)}; choose from {SECTIONS + OPTIONAL}")
     tune = not a.no_malloc_tuning and not a.smoke
     kw = dict(threads=a.threads, quick=a.quick or a.smoke, tune_malloc=tune, isolated=not a.smoke)
     if a.smoke:
@@ -76,6 +78,10 @@ def main(argv=None) -> dict:
         tables += ts
         for t in ts:
             print(t.text(), flush=True)
+    if "compile" in only:
+        t, raw["compile"] = bench_compile.table(threads=a.threads, quick=a.quick or a.smoke)
+        tables.append(t)
+        print(t.text(), flush=True)
     info_end = machine_info(a.threads)
     targets = check_targets(raw, configs[0], T, batches[0], n_envs)
     print(targets.text())

@@ -12,6 +12,7 @@ Glue lines (beyond TorchRL / torch calls and this package's public API): 0. The 
 ``torch.get_rng_state()`` beside the state dicts (``torch.save``): a torch call (the Langevin noise and the
 sampler draw from torch's generator, as any TorchRL loop's exploration does).
 """
+import pytest
 import torch
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -106,3 +107,42 @@ def test_the_torchrl_user_loop(tmp_path):
     assert batch.shape == (2, 8) and torch.isfinite(batch[ACT]).all() and batch[ACT].abs().le(2).all()
     z = batch["next", "lpt_z"]
     assert torch.equal(z, z[:, :1].expand_as(z))  # one plan per episode, for the TargetReturn's y
+
+
+def test_the_actor_takes_the_generator_the_loss_takes():
+    """An observation encoder in front of the generator: trained through the loss, run by the actor at
+    each step, the actions those of the training forward on the encoded observations."""
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    torch.manual_seed(0)
+    encoder = TensorDictModule(torch.nn.Linear(3, 4), in_keys=["observation"], out_keys=["obs_enc"])
+    generator = TensorDictSequential(encoder, make_trajectory_generator(
+        4, 1, in_keys=["obs_enc", ACT, "z"], latent_shape=LATENT, context_length=3, hidden=16, n_layers=1,
+        n_heads=1, max_timestep=16, action_low=-2.0, action_high=2.0))
+    prior, head = make_prior(LATENT, "mlp", hidden=8), make_return_head(LATENT, hidden=8)
+    loss = LPTLoss(prior, generator, head, langevin_steps=1)
+    loss.set_keys(observation=OBS, action=ACT)
+    B, T = 2, 5
+    batch = TensorDict({OBS: torch.randn(B, T, 3), ACT: torch.rand(B, T, 1), "return": torch.randn(B)}, [B])
+    loss(batch)["loss_action"].backward()
+    assert encoder.module.weight.grad is not None  # the encoder trains through the loss
+
+    actor = LPTActor(prior, generator, head, target_return=0.0, langevin_steps=1)
+    actor.set_keys(observation=OBS, action=ACT)
+    assert actor.tensor_keys.observation == OBS and actor.in_keys[0] == OBS  # the env key the encoder reads
+    assert isinstance(actor.tensor_keys, LPTActor._AcceptedKeys)
+    spec = actor.spec
+    assert spec[ACT].shape == (1,) and spec[ACT].space.low.item() == -2.0 and ("next", "lpt_step") in spec.keys(True)
+    obs, td, actions = torch.randn(B, T, 3), None, []
+    for t in range(T):
+        state = {} if td is None else {k: td["next", k] for k in actor.state_keys}
+        td = actor(TensorDict({OBS: obs[:, t], "is_init": torch.full((B, 1), t == 0), **state}, [B]))
+        assert spec[ACT].is_in(td[ACT])
+        actions.append(td[ACT])
+    with torch.no_grad():
+        generator.eval()  # the actor acts without dropout
+        full = generator.module[-1].module(encoder.module(obs), torch.stack(actions, 1), td["next", "lpt_z"])
+    torch.testing.assert_close(torch.stack(actions, 1), full, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="unknown.*obs"):
+        actor.set_keys(obs="x")
