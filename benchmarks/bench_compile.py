@@ -120,7 +120,7 @@ def table(*, threads: int = 1, quick: bool = False, backend: str = "aot_eager", 
           what: tuple = ("train", "act"), trace_autograd: bool = False, **_) -> tuple[Table, dict]:
     repeats = 3 if quick else 8
     cols = ["what", "mode", "s per call (wall)", "s per call (CPU)", "first call s", "graph breaks", "graphs",
-            "compiled / eager (wall)"]
+            "compiled / eager (wall)", "compiled / eager (CPU)"]
     t = Table(f"torch.compile vs eager, tiny model ({CONFIG.langevin_steps} Langevin steps, batch {BATCH} x T={T}; "
               f"acting {N_ENVS} envs), {threads} thread(s)", cols)
     raw = {}
@@ -131,17 +131,20 @@ def table(*, threads: int = 1, quick: bool = False, backend: str = "aot_eager", 
         comp = run_one(name, backend, threads, repeats, timeout, trace_autograd)
         raw[name] = {"eager": eager, backend: comp}
         t.add(label, "eager", eager.get("wall_s", float("nan")), eager.get("cpu_s", float("nan")),
-              eager.get("first_s", float("nan")), "-", "-", "-")
+              eager.get("first_s", float("nan")), "-", "-", "-", "-")
         if "wall_s" in comp and "wall_s" in eager:
-            ratio = comp["wall_s"] / eager["wall_s"]
+            wall, cpu = comp["wall_s"] / eager["wall_s"], comp["cpu_s"] / eager["cpu_s"]
             t.add(label, backend, comp["wall_s"], comp["cpu_s"], comp["first_s"], comp["graph_breaks"],
-                  comp["graphs"], ratio)
-            t.notes.append(f"{label}: compiled ({backend}) is {ratio:.2f}x eager's time per call: "
-                           + ("compile pays" if ratio < 1 else "compile does NOT pay on this machine")
+                  comp["graphs"], wall, cpu)
+            # on a shared machine the CPU time is the steadier measure (benchmarks/common.py): it decides
+            t.notes.append(f"{label}: compiled ({backend}) takes {cpu:.2f}x eager's CPU time per call ({wall:.2f}x "
+                           "its wall time): " + ("compile pays" if max(cpu, wall) < 1 else
+                                                 "compile pays in wall time only" if wall < 1 else
+                                                 "compile does NOT pay on this machine")
                            + f", after a {comp['first_s']:.0f} s first call")
         else:
             why = f"did not finish in {timeout:.0f} s" if comp.get("timeout") else comp.get("error", "failed")
-            t.add(label, backend, "-", "-", why, "-", "-", "-")
+            t.add(label, backend, "-", "-", why, "-", "-", "-", "-")
             t.notes.append(f"{label}: compiled ({backend}) {why}: compile does NOT pay on this machine")
     return t, raw
 

@@ -102,7 +102,17 @@ class LPTLoss(LossModule):
             same, so its mean over the batch is the ``"mean"`` loss and its sum the ``"sum"``
             loss), ``loss_return[i] = -return_weight * log p_gamma(y_i | z_i)`` and the
             diagnostics per trajectory.
-        check_inputs (bool): validate shapes, keys and finiteness (host syncs). Default True.
+        check_inputs (bool): validate shapes, keys and finiteness (host syncs). Default True. Under
+            ``torch.compile`` the value checks (finite returns, right-padded masks) are skipped: they
+            are data-dependent; shapes and dtypes are still checked.
+
+    ``torch.compile(loss)`` traces no data-dependent Python: with persistent chains in the batch
+    the compiled sampler runs ``max(langevin_steps, langevin_steps_persistent)`` steps (the chains
+    that need fewer are masked, the same ``z0``) instead of the eager loss's host-synced
+    ``max`` over the batch, and the parameters are not frozen while sampling (only memory).
+    Dynamo still breaks the graph at the sampler's ``torch.autograd.grad`` (unless
+    ``torch._dynamo.config.trace_autograd_ops``); ``benchmarks/bench_compile.py`` measures whether
+    compiling pays (docs/performance.md).
 
     Examples:
         >>> import torch
@@ -309,11 +319,13 @@ class LPTLoss(LossModule):
                                     f"(batch.to({dtype})) or the loss (loss.to({value.dtype}))")
             if y.shape != (B,):
                 raise ValueError(f"LPTLoss: {k.return_!r} must be [B={B}] (one return per trajectory), got {tuple(y.shape)}")
-            if not torch.isfinite(y).all():
+            # the checks of values are host syncs (graph breaks): a compiled call checks shapes and dtypes only
+            values = not torch.compiler.is_compiling()
+            if values and not torch.isfinite(y).all():
                 raise ValueError(f"LPTLoss: {k.return_!r} contains NaN/inf at rows {(~torch.isfinite(y)).nonzero().flatten().tolist()}")
             if mask is not None and mask.shape != obs.shape[:2]:
                 raise ValueError(f"LPTLoss: {k.mask!r} must be [B, T]={tuple(obs.shape[:2])}, got {tuple(mask.shape)}")
-            if mask is not None:
+            if values and mask is not None:
                 _check_right_padded(mask.bool(), k.mask)
             check = getattr(self.action_likelihood, "validate_inputs", None)
             if check is not None and type(self.trajectory_generator) is TensorDictModule:
