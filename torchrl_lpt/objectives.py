@@ -17,6 +17,7 @@ from .modules.wiring import find_part, latent_key, single_in_key
 __all__ = ["LPTLoss"]
 
 REDUCTIONS = ("mean", "sum", "none")
+_compiling = torch.compiler.is_compiling  # True while dynamo traces (a name of its own: tests patch it here)
 
 
 class _Batch(NamedTuple):
@@ -298,7 +299,7 @@ class LPTLoss(LossModule):
             )
         obs, action, y = td.get(k.observation), td.get(k.action), td.get(k.return_)
         # (dynamo cannot trace the inference-mode queries; a compiled call checks nothing here)
-        if not torch.compiler.is_compiling() and (torch.is_inference_mode_enabled() or obs.is_inference()):
+        if not _compiling() and (torch.is_inference_mode_enabled() or obs.is_inference()):
             where = "called under torch.inference_mode()" if torch.is_inference_mode_enabled() else \
                 "given tensors made under torch.inference_mode()"
             raise RuntimeError(
@@ -320,7 +321,7 @@ class LPTLoss(LossModule):
             if y.shape != (B,):
                 raise ValueError(f"LPTLoss: {k.return_!r} must be [B={B}] (one return per trajectory), got {tuple(y.shape)}")
             # the checks of values are host syncs (graph breaks): a compiled call checks shapes and dtypes only
-            values = not torch.compiler.is_compiling()
+            values = not _compiling()
             if values and not torch.isfinite(y).all():
                 raise ValueError(f"LPTLoss: {k.return_!r} contains NaN/inf at rows {(~torch.isfinite(y)).nonzero().flatten().tolist()}")
             if mask is not None and mask.shape != obs.shape[:2]:
@@ -426,7 +427,7 @@ class LPTLoss(LossModule):
         modules = (self.prior, self.trajectory_generator, self.return_head)
         if steps is None:
             n_steps = self.langevin_steps
-        elif torch.compiler.is_compiling():
+        elif _compiling():
             # no data-dependent loop length in a compiled graph: run the longest, the chains that need
             # fewer steps are masked (steps_per_sample) and do not move after theirs (the same z0)
             n_steps = max(self.langevin_steps, self.langevin_steps_persistent)
@@ -434,7 +435,7 @@ class LPTLoss(LossModule):
             n_steps = int(steps.max())  # a host sync: fewer steps when every chain of the batch is warm
         # freezing the parameters only spares autograd their saved tensors (the sampler differentiates
         # with respect to z0 alone); dynamo cannot trace requires_grad_ on parameters: not compiled
-        frozen = contextlib.nullcontext() if torch.compiler.is_compiling() else frozen_parameters(*modules)
+        frozen = contextlib.nullcontext() if _compiling() else frozen_parameters(*modules)
         with eval_mode(*modules), frozen:
             return langevin_sample(
                 self._target(batch),

@@ -52,3 +52,22 @@ def test_the_functional_api_swaps_every_parameter():
     restored = TensorDict.from_module(loss)
     assert all(torch.equal(restored.get(k), params.get(k)) for k in params.keys(True, True))  # swapped back
     assert any(params.get(k).abs().sum() > 0 for k in params.keys(True, True))
+
+
+@pytest.mark.parametrize("warm", [[True, False, True], [True, True, True]])
+def test_the_compiled_sampler_runs_the_longest_loop_to_the_same_z0(monkeypatch, warm):
+    """Under torch.compile the loop length does not depend on the chains (no host sync); the chains that
+    need fewer steps are masked, so z0 and the loss terms are the eager ones (here with N=3 from noise,
+    1 from a chain, noise off: the same numbers whatever the RNG)."""
+    loss = _loss()
+    loss.langevin_steps, loss.langevin_steps_persistent, loss.langevin_noise = 3, 1, False
+    B = len(warm)
+    td = TensorDict({"observation": torch.randn(B, 4, 2), "action": torch.rand(B, 4, 1), "return": torch.randn(B),
+                     "z0_chain": torch.randn(B, *LATENT), "z0_chain_valid": torch.tensor(warm)}, [B])
+    torch.manual_seed(1)  # the fresh chains' starting noise
+    eager = loss(td)
+    monkeypatch.setattr("torchrl_lpt.objectives._compiling", lambda: True)  # the path a compiled call traces
+    torch.manual_seed(1)
+    compiled = loss(td)
+    for key in ("z0", "loss_action", "loss_return"):
+        torch.testing.assert_close(compiled[key], eager[key], rtol=0, atol=0, msg=key)
