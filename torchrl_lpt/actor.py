@@ -141,7 +141,8 @@ class LPTActor(TensorDictModuleBase):
         ...     make_return_head(latent), target_return=1.0, langevin_steps=2)
         >>> actor.set_keys(observation=("agent", "obs"))  # doctest: +ELLIPSIS
         LPTActor(...)
-        >>> td = actor(TensorDict({("agent", "obs"): torch.randn(2, 3), "is_init": torch.ones(2, 1, dtype=torch.bool)}, [2]))
+        >>> td = TensorDict({("agent", "obs"): torch.randn(2, 3), "is_init": torch.ones(2, 1, dtype=torch.bool)}, [2])
+        >>> td = actor(td)
         >>> td["action"].shape, td["next", "lpt_step"].view(-1).tolist()
         (torch.Size([2, 1]), [1, 1])
     """
