@@ -1,6 +1,7 @@
 """``LPTLoss``: maximum-likelihood learning of the Latent Plan Transformer (Algorithm 1)."""
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -16,6 +17,7 @@ from .modules.wiring import find_part, latent_key, single_in_key
 __all__ = ["LPTLoss"]
 
 REDUCTIONS = ("mean", "sum", "none")
+_compiling = torch.compiler.is_compiling  # True while dynamo traces (a name of its own: tests patch it here)
 
 
 class _Batch(NamedTuple):
@@ -101,7 +103,17 @@ class LPTLoss(LossModule):
             same, so its mean over the batch is the ``"mean"`` loss and its sum the ``"sum"``
             loss), ``loss_return[i] = -return_weight * log p_gamma(y_i | z_i)`` and the
             diagnostics per trajectory.
-        check_inputs (bool): validate shapes, keys and finiteness (host syncs). Default True.
+        check_inputs (bool): validate shapes, keys and finiteness (host syncs). Default True. Under
+            ``torch.compile`` the value checks (finite returns, right-padded masks) are skipped: they
+            are data-dependent; shapes and dtypes are still checked.
+
+    ``torch.compile(loss)`` traces no data-dependent Python: with persistent chains in the batch
+    the compiled sampler runs ``max(langevin_steps, langevin_steps_persistent)`` steps (the chains
+    that need fewer are masked, the same ``z0``) instead of the eager loss's host-synced
+    ``max`` over the batch, and the parameters are not frozen while sampling (only memory).
+    Dynamo still breaks the graph at the sampler's ``torch.autograd.grad`` (unless
+    ``torch._dynamo.config.trace_autograd_ops``); ``benchmarks/bench_compile.py`` measures whether
+    compiling pays (docs/performance.md).
 
     Examples:
         >>> import torch
@@ -286,7 +298,8 @@ class LPTLoss(LossModule):
                 "Remap names with loss.set_keys(observation=..., action=..., return_=...)."
             )
         obs, action, y = td.get(k.observation), td.get(k.action), td.get(k.return_)
-        if torch.is_inference_mode_enabled() or obs.is_inference():
+        # (dynamo cannot trace the inference-mode queries; a compiled call checks nothing here)
+        if not _compiling() and (torch.is_inference_mode_enabled() or obs.is_inference()):
             where = "called under torch.inference_mode()" if torch.is_inference_mode_enabled() else \
                 "given tensors made under torch.inference_mode()"
             raise RuntimeError(
@@ -307,11 +320,13 @@ class LPTLoss(LossModule):
                                     f"(batch.to({dtype})) or the loss (loss.to({value.dtype}))")
             if y.shape != (B,):
                 raise ValueError(f"LPTLoss: {k.return_!r} must be [B={B}] (one return per trajectory), got {tuple(y.shape)}")
-            if not torch.isfinite(y).all():
+            # the checks of values are host syncs (graph breaks): a compiled call checks shapes and dtypes only
+            values = not _compiling()
+            if values and not torch.isfinite(y).all():
                 raise ValueError(f"LPTLoss: {k.return_!r} contains NaN/inf at rows {(~torch.isfinite(y)).nonzero().flatten().tolist()}")
             if mask is not None and mask.shape != obs.shape[:2]:
                 raise ValueError(f"LPTLoss: {k.mask!r} must be [B, T]={tuple(obs.shape[:2])}, got {tuple(mask.shape)}")
-            if mask is not None:
+            if values and mask is not None:
                 _check_right_padded(mask.bool(), k.mask)
             check = getattr(self.action_likelihood, "validate_inputs", None)
             if check is not None and type(self.trajectory_generator) is TensorDictModule:
@@ -409,10 +424,19 @@ class LPTLoss(LossModule):
         batch = self._read(tensordict) if _batch is None else _batch
         B = batch.action.shape[0]
         z_init, steps = self._initial_chains(tensordict, B, batch.action.device)
-        # a host sync, and a torch.compile graph break: the loop length depends on the chains' state
-        n_steps = self.langevin_steps if steps is None else int(steps.max())
         modules = (self.prior, self.trajectory_generator, self.return_head)
-        with eval_mode(*modules), frozen_parameters(*modules):
+        if steps is None:
+            n_steps = self.langevin_steps
+        elif _compiling():
+            # no data-dependent loop length in a compiled graph: run the longest, the chains that need
+            # fewer steps are masked (steps_per_sample) and do not move after theirs (the same z0)
+            n_steps = max(self.langevin_steps, self.langevin_steps_persistent)
+        else:
+            n_steps = int(steps.max())  # a host sync: fewer steps when every chain of the batch is warm
+        # freezing the parameters only spares autograd their saved tensors (the sampler differentiates
+        # with respect to z0 alone); dynamo cannot trace requires_grad_ on parameters: not compiled
+        frozen = contextlib.nullcontext() if _compiling() else frozen_parameters(*modules)
+        with eval_mode(*modules), frozen:
             return langevin_sample(
                 self._target(batch),
                 z_init,
