@@ -21,7 +21,8 @@ def load_example(name: str, folder: str = "examples"):
 def tiny_args(root, out, *extra):
     args = ["--dataset", "maze2d-umaze", "--dataset-steps", "1500", "--ref-episodes", "2", "--root", str(root),
             "--out", str(out), "--steps", "4", "--eval-episodes", "2", "--n-envs", "2", "--logger", "csv",
-            "hidden=16", "n_heads=2", "latent_dim=8", "batch_size=4", "max_episode_steps=20",
+            "hidden=16", "n_heads=2", "latent_dim=8", "unet_dim=8", "unet_dim_mults=[1,2]", "batch_size=4",
+            "max_episode_steps=20",
             "dt.train_steps=3", "dt.hidden=16", "dt.n_layers=1", "bc.train_steps=3", "bc.hidden=16", *extra]
     args += ["--baseline", "bc"]
     if HAS_TRANSFORMERS:

@@ -8,7 +8,6 @@ import sys
 import textwrap
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCKER = textwrap.dedent("""
@@ -74,7 +73,7 @@ def test_the_core_runs_without_the_extras(tmp_path):
     assert "ok True True\nloaded []\n" in out, out
 
 
-@pytest.mark.parametrize("code,extra", [
+FEATURES = [  # (code, the extra it needs)
     ("from torchrl_lpt import plots; plots.learning_curve([{'step': 1, 'train/loss_action': 1.0}], 'a.png')",
      "plots"),
     ("from torchrl_lpt import plots; plots.latent_tsne(*[torch.zeros(4, 2)] * 4, 'a.png')", "plots"),
@@ -83,20 +82,24 @@ def test_the_core_runs_without_the_extras(tmp_path):
     ("from torchrl_lpt.generators import get_generator; get_generator('connect-four')", "connect-four"),
     ("from torchrl_lpt.baselines.dt import DTConfig, DTNet; DTNet(3, 2, DTConfig(), obs_loc=torch.zeros(3), "
      "obs_scale=torch.ones(3), return_scale=1.0)", "dt"),
-])
-def test_a_feature_without_its_extra_names_it(code, extra, tmp_path):
-    out = run_without_extras(f"""
-        import torch
+]
+
+
+def test_a_feature_without_its_extra_names_it_and_the_default_job_checks_before_any_work(tmp_path):
+    """Each feature, tried in turn in one interpreter without the extras (a failed import leaves nothing
+    cached, so each try starts as in a fresh one), names its extra; the default job asks for the plots
+    extra before any work. One interpreter: each start imports torch and torchrl (~10 s of CPU)."""
+    tries = "".join(f"""
+        print("try", {i})
         try:
             {code}
         except ImportError as err:
             print(err)
-    """, tmp_path)
-    assert f'pip install "torchrl_lpt[{extra}]"' in out, out
-
-
-def test_the_default_job_checks_for_the_plots_extra_before_any_work(tmp_path):
+    """ for i, (code, _) in enumerate(FEATURES))
     out = run_without_extras("""
+        import torch
+    """ + tries + """
+        print("try job")
         sys.path.insert(0, "tests")
         from _examples import load_example
         example = load_example("lpt_d4rl")
@@ -109,7 +112,12 @@ def test_the_default_job_checks_for_the_plots_extra_before_any_work(tmp_path):
         except SystemExit as exit:
             print("exit", exit.code, stderr.getvalue())
     """, tmp_path)
-    assert out.startswith("exit 2") and 'pip install "torchrl_lpt[plots]"' in out and "--no-plots" in out, out
+    parts = out.split("try ")[1:]
+    assert len(parts) == len(FEATURES) + 1, out
+    for (code, extra), part in zip(FEATURES, parts):
+        assert f'pip install "torchrl_lpt[{extra}]"' in part, (code, part)
+    job = parts[-1]
+    assert job.startswith("job\nexit 2") and 'pip install "torchrl_lpt[plots]"' in job and "--no-plots" in job, job
 
 
 def test_the_extras_are_declared_as_the_code_names_them():

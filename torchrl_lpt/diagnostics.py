@@ -118,10 +118,11 @@ def unstable_guidance(plain: PlanDiagnostics, guided: PlanDiagnostics, return_st
     off_plain, off_guided = abs(plain.plan_return_pred - y), abs(guided.plan_return_pred - y)
     if off_guided <= off_plain + return_std:
         return None
-    return (f"the plans of the larger guidance weight predict r(U(z)) = {guided.plan_return_pred:.4g} for y = {y:g}, "
-            f"farther from y than the smaller weight's ({plain.plan_return_pred:.4g}; ||z0|| {guided.plan_z0_norm:.2f} "
-            f"against {plain.plan_z0_norm:.2f}): its planning chain overshoots. Plan with a smaller step and more "
-            f"steps, e.g. plan_step_size=<a tenth> plan_langevin_steps=<10x> (docs/model.md)")
+    return (f"the model predicts a return of {guided.plan_return_pred:.4g} for the plans of the larger guidance "
+            f"weight, aimed at y = {y:g}: farther from y than the smaller weight's plans ({plain.plan_return_pred:.4g}; "
+            f"plan norms {guided.plan_z0_norm:.2f} against {plain.plan_z0_norm:.2f}), so its planning chain "
+            f"overshoots. Plan with a smaller step and more steps, e.g. plan_step_size=<a tenth> "
+            f"plan_langevin_steps=<10x> (docs/model.md)")
 
 
 def action_log_prob_per_step(loss, batch: TensorDictBase, z: torch.Tensor,

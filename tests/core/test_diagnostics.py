@@ -150,7 +150,9 @@ def test_guidance_that_moves_the_plans_away_from_the_target_is_named():
     assert unstable_guidance(replace(base, plan_return_pred=31.6), replace(base, plan_return_pred=44.4), 8.7) is None
     assert unstable_guidance(plain, replace(base, plan_return_pred=41.5), return_std=8.7) is None  # within the spread
     warning = unstable_guidance(plain, away, return_std=8.7)
-    assert "r(U(z)) = 3.4 for y = 52, farther from y than the smaller weight's (49.7" in warning
+    assert "a return of 3.4 for the plans of the larger guidance weight, aimed at y = 52: farther from y than the " \
+           "smaller weight's plans (49.7" in warning
+    assert "r(U(z))" not in warning and "||z0||" not in warning  # printed without --verbose: plain words
     assert "plan_step_size" in warning and "plan_langevin_steps" in warning
     with pytest.raises(ValueError, match="different targets: 52.0 and 10.0"):
         unstable_guidance(plain, replace(away, target_return=10.0), 8.7)

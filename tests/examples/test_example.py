@@ -381,6 +381,7 @@ def _torchrun(argv, *, timeout):
                           env=dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=repo))
 
 
+@pytest.mark.slow  # two torchrun processes (~50 s of CPU); the DDP maths run by default in tests/core/test_distributed.py
 def test_two_ranks_train_one_model_and_rank_0_alone_writes_the_run(smoke, tmp_path):
     root, _, _ = smoke
     run = tmp_path / "run"

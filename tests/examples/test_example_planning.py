@@ -44,6 +44,13 @@ def test_diagnostics_cli_plans_from_the_chain_or_from_noise(smoke, capsys):
     assert "'hidden' is set by the trained model" in capsys.readouterr().err
 
 
+def _nearest_norms(bank, y, k):
+    """``||z0||`` of the bank rows whose returns are among the ``k`` nearest ``y``, ties included (returns are
+    often equal: which of the tied rows a draw takes is the planner's choice)."""
+    distance = (bank[1] - y).abs()
+    return bank[0][distance <= distance.sort().values[min(k, len(distance)) - 1]].flatten(1).norm(dim=-1)
+
+
 def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, tmp_path, monkeypatch, capsys):
     """``plan_init=posteriors``: the example hands the actors a bank of posteriors of the trajectories near the
     target; the diagnostics CLI's ``plan_init=posteriors plan_bank=chains`` with no step plans a stored chain
@@ -64,8 +71,7 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     assert diagnose([str(path), "--root", str(root), "--n-traj", "4", "--json", "plan_init=posteriors",
                      "plan_bank=chains", "plan_langevin_steps=0"]) == 0
     figures = json.loads(capsys.readouterr().out)
-    nearest = torch.argsort((bank[1] - figures["target_return"]).abs())[:k]
-    norms = bank[0][nearest].flatten(1).norm(dim=-1)
+    norms = _nearest_norms(bank, figures["target_return"], k)
     assert float(norms.min()) - 1e-4 <= figures["plan_z0_norm"] <= float(norms.max()) + 1e-4
     assert diagnose([str(path), "--root", str(root), "plan_init=posteriors", "plan_bank=stored"]) == 2
     assert "LPTConfig.plan_bank='stored' is invalid" in capsys.readouterr().err
@@ -73,7 +79,7 @@ def test_plan_init_posteriors_plans_from_the_posteriors_near_the_target(smoke, t
     assert diagnose([str(path), "--root", str(root), "--n-traj", "4", "--json", "plan_init=posteriors",
                      "plan_bank=chains", "plan_bank_k=2", "plan_bank_start_k=1", "plan_langevin_steps=0"]) == 0
     near = json.loads(capsys.readouterr().out)
-    two = bank[0][torch.argsort((bank[1] - near["target_return"]).abs())[:2]].flatten(1).norm(dim=-1)
+    two = _nearest_norms(bank, near["target_return"], 2)
     assert float(two.min()) - 1e-4 <= near["plan_z0_norm"] <= float(two.max()) + 1e-4
     assert diagnose([str(path), "--root", str(root), "plan_init=chain", "plan_bank_start_k=1"]) == 2
     assert "needs plan_init=posteriors" in capsys.readouterr().err
