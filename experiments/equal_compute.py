@@ -2,8 +2,11 @@
 
 A DT step costs about a tenth of an LPT step, so a comparison at equal gradient steps gives DT a tenth of
 LPT's compute. Here every method gets the same training budget, measured as CPU seconds of its own
-training in the same process (one torch thread; evaluation excluded), which load on shared cores inflates
-far less than wall-clock time. Per seed:
+training in the same process (one torch thread; evaluation excluded). Load on the cores inflates CPU time
+less than wall-clock time, but it does inflate it: on this project's 2-core machine one LPT step took 1.04
+CPU s alone and 1.8 CPU s beside four other jobs (load 7), and the methods train one after the other, so a
+load that changes during a seed shifts the budgets. Run it alone on the machine; it warns when it starts on
+a loaded one. Per seed:
 
 1. LPT trains ``--steps`` steps with the example's config (preset, profile, ``key=value`` overrides:
    ``examples/lpt_d4rl.py`` builds it); it is evaluated at ``--points`` evenly spaced steps (LPT-EI, and
@@ -236,11 +239,25 @@ def _plot(per_seed: dict, path: Path, title: str) -> None:
     _save(fig, path)
 
 
+def warn_if_loaded(limit: float = 1.0) -> float:
+    """Warn (stderr) when the machine is already busy: CPU seconds per step rise under contention (module
+    docstring), so equal CPU budgets are only equal compute on an otherwise idle machine. Returns the load."""
+    import os
+
+    load = os.getloadavg()[0]
+    if load > limit:
+        print(f"warning: load average {load:.1f} before this job started: CPU time per step rises under "
+              "contention (1.04 -> 1.8 CPU s per LPT step at load 7 on 2 cores), which shifts the equal-compute "
+              "budgets; run this study alone on the machine", file=sys.stderr, flush=True)
+    return load
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     if args.summarize:
         print(summarize(Path(args.summarize)))
         return
+    warn_if_loaded()
     import torch
 
     import lpt_d4rl as ex

@@ -71,6 +71,16 @@ def test_bad_flags_are_refused_before_any_work(capsys):
         assert expected in capsys.readouterr().err
 
 
+def test_a_loaded_machine_is_named_before_the_budgets_are_measured(capsys, monkeypatch):
+    ec = load_example("equal_compute", "experiments")
+    monkeypatch.setattr("os.getloadavg", lambda: (7.3, 5.0, 3.0))
+    assert ec.warn_if_loaded() == 7.3
+    assert "load average 7.3 before this job started" in capsys.readouterr().err
+    monkeypatch.setattr("os.getloadavg", lambda: (0.2, 0.5, 0.5))
+    ec.warn_if_loaded()
+    assert capsys.readouterr().err == ""
+
+
 @pytest.mark.slow
 def test_a_tiny_run_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
