@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import statistics
 import subprocess
 import sys
 import time
@@ -27,6 +26,7 @@ if __package__ in (None, ""):  # `python benchmarks/bench_compile.py`
     __package__ = "benchmarks"
 
 from .common import ROOT, TINY, Table, build_model, machine_info, make_actor, trajectory_batch  # noqa: E402
+from .common import measure as timed  # noqa: E402
 
 # Langevin steps equal from noise and from a chain (as the official code's 3 / 3): the compiled
 # sampler then runs exactly the eager one's steps (see LPTLoss.sample_posterior)
@@ -38,16 +38,6 @@ def _counters() -> tuple[int, int]:
     from torch._dynamo.utils import counters
 
     return sum(counters["graph_break"].values()), counters["stats"]["unique_graphs"]
-
-
-def _timed(fn, repeats: int) -> dict:
-    wall, cpu = [], []
-    for _ in range(repeats):
-        w0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - w0)
-        cpu.append(time.process_time() - c0)
-    return {"wall_s": statistics.median(wall), "cpu_s": statistics.median(cpu)}
 
 
 def measure(what: str, backend: str | None, threads: int, repeats: int, trace_autograd: bool = False) -> dict:
@@ -97,7 +87,7 @@ def measure(what: str, backend: str | None, threads: int, repeats: int, trace_au
     call()  # the first call compiles
     first = time.perf_counter() - w0
     call()  # a recompile, if any, happens here (the second call's state)
-    res = _timed(call, repeats)
+    res = timed(call, repeats=repeats, warmup=0)
     breaks, graphs = _counters() if backend is not None else (0, 0)
     return dict(res, first_s=first, graph_breaks=breaks, graphs=graphs)
 
