@@ -441,7 +441,7 @@ def run_seed(seed, args, dataset, dataset_id, cfg, baseline_cfgs, target, make_e
         metrics = evaluate(actor, make_env, seed=10_000 + seed, **eval_kw).summary()
         # the plan diagnostics as training goes (logged as diag/*): is the posterior collapsing?
         d = diagnose_run(loss, cfg, dataset, target_return=target, plan_start=start, heldout=heldout, seed=seed,
-                         guidance_weights=(1.0,), n_traj=32, n_top=8)[0]
+                         guidance_weights=(cfg.guidance_weight,), n_traj=32, n_top=8)[0]
         return metrics | {f"diag/{k}": v for k, v in d.to_dict().items() if k != "n_traj"}
 
     # Algorithm 1. TrainingRun builds the model, optimizer and replay buffer (with a chain per trajectory),

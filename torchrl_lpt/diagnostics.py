@@ -41,13 +41,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from dataclasses import asdict, dataclass
 from typing import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 
 from .langevin import crop_batch, infer_plan, posterior_chains
 from .planning import PlanStart, check_target, draw_starts
