@@ -48,10 +48,10 @@ from torchrl_lpt.planning import PlanStart
 from torchrl_lpt.presets import get_preset
 from torchrl_lpt.train import train
 
-# CPU-sized overrides of the preset (--profile small). return_sigma=0.1: with the preset's
-# sigma of 1 the return term is too weak at a CPU budget, the return head does not learn
-# and the plans ignore y (docs/connect_four.md has the measurement).
-SMALL = dict(hidden=64, n_heads=4, latent_dim=16, batch_size=32, langevin_steps=4, train_steps=1000, return_sigma=0.1)
+# CPU-sized overrides of the preset (--profile small). The preset's return_sigma is 0.1 (presets.RETURN_SIGMA):
+# with a sigma of 1 the return term is too weak at a CPU budget, the return head does not learn and the plans
+# ignore y (docs/connect_four.md has the measurement).
+SMALL = dict(hidden=64, n_heads=4, latent_dim=16, batch_size=32, langevin_steps=4, train_steps=1000)
 # DT on the same footing: LPT's generator sizes, context, learning rate; ~as many action
 # predictions per batch (128 windows of K=4 steps vs 32 games of ~11 steps).
 DT_BASE = dict(n_layers=3, n_heads=4, dropout=0.1, batch_size=128, weight_decay=1e-4, warmup_ratio=0.1)

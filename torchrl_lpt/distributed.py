@@ -45,7 +45,8 @@ __all__ = ["DataParallel", "setup", "launched_by_torchrun"]
 # One training step's cross-rank scalars, summed: valid steps, trajectories, Ctrl-C flags,
 # non-finite flags, then the metrics weighted by trajectories (averaged over the global batch).
 # what each optimizer step reports (the loss outputs averaged over the batch), here and in train.py
-STEP_METRICS = ("loss_action", "loss_return", "energy_before", "energy_after", "return_error")
+# what the training loop logs per step (the loss's energy_after is deselected there: it costs a forward)
+STEP_METRICS = ("loss_action", "loss_return", "energy_before", "return_error")
 
 
 def launched_by_torchrun() -> bool:

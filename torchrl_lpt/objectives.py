@@ -107,6 +107,12 @@ class LPTLoss(LossModule):
             ``torch.compile`` the value checks (finite returns, right-padded masks) are skipped: they
             are data-dependent; shapes and dtypes are still checked.
 
+    The output also holds detached diagnostics: ``energy_before`` / ``energy_after`` (mean
+    ``-log p(z0 | tau, y)`` at the chains' start and at the sampled ``z0``), ``return_error`` and the
+    sampled ``z0``. ``energy_after`` costs one more forward of the three modules per step (~8-10 % of a
+    training step): ``loss.select_out_keys(...)`` without it skips that evaluation, as
+    :class:`~torchrl_lpt.train.TrainingRun` does.
+
     ``torch.compile(loss)`` traces no data-dependent Python: with persistent chains in the batch
     the compiled sampler runs ``max(langevin_steps, langevin_steps_persistent)`` steps (the chains
     that need fewer are masked, the same ``z0``) instead of the eager loss's host-synced
@@ -412,8 +418,10 @@ class LPTLoss(LossModule):
         """The sampler's target ``z0 -> log p(z0 | tau, y)`` (up to a constant), ``[B]``, for this batch."""
         return self._target(self._read(tensordict))
 
-    def sample_posterior(self, tensordict: TensorDictBase, *, _batch: _Batch | None = None):
-        """Langevin ``z0 ~ p(z0 | tau, y)`` from the batch's chains (or noise). Returns a :class:`LangevinResult`.
+    def sample_posterior(self, tensordict: TensorDictBase, *, energy_after: bool = True, _batch: _Batch | None = None):
+        """Langevin ``z0 ~ p(z0 | tau, y)`` from the batch's chains (or noise). Returns a :class:`LangevinResult`;
+        ``energy_after=False`` skips the evaluation at the result (``log_prob_final`` is then None): one
+        forward of the three modules less.
 
         The modules run in eval mode while sampling (no dropout), so the target is
         the model's posterior rather than a randomly perturbed one, and their
@@ -445,29 +453,32 @@ class LPTLoss(LossModule):
                 noise=self.langevin_noise,
                 grad_clip=self.langevin_grad_clip,
                 steps_per_sample=steps,
-                final_log_prob=True,
+                final_log_prob=energy_after,
             )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = self._read(tensordict)
-        sample = self.sample_posterior(tensordict, _batch=batch)
+        # the energy at the sampled z0 costs a forward of its own: only when it is selected (select_out_keys)
+        energy_after = "energy_after" in self.out_keys
+        sample = self.sample_posterior(tensordict, energy_after=energy_after, _batch=batch)
         z0 = sample.z0  # detached: Algorithm 1 takes the MLE step at the sampled z0
 
         lp_action = self._action_log_prob(batch, z0)  # [B]
         lp_return, return_pred = self._return_log_prob(batch)  # [B]; the latent of z0 is in modules_td
         B = lp_action.shape[0]
         return_error = (return_pred.detach() - batch.y).abs()
-        energy_before, energy_after = -sample.log_prob_init, -sample.log_prob_final
+        energies = {"energy_before": -sample.log_prob_init}
+        if energy_after:
+            energies["energy_after"] = -sample.log_prob_final
         if self.reduction == "none":
             terms = {"loss_action": -lp_action * (B / batch.n_valid), "loss_return": -self.return_weight * lp_return,
-                     "energy_before": energy_before, "energy_after": energy_after, "return_error": return_error}
+                     **energies, "return_error": return_error}
             batch_size = [B]
         else:
             scale = B if self.reduction == "sum" else 1
             terms = {"loss_action": -lp_action.sum() * (scale / batch.n_valid),
                      "loss_return": -self.return_weight * (lp_return.sum() if scale != 1 else lp_return.mean()),
-                     "energy_before": energy_before.mean(), "energy_after": energy_after.mean(),
-                     "return_error": return_error.mean()}
+                     **{k: v.mean() for k, v in energies.items()}, "return_error": return_error.mean()}
             batch_size = []
         out = TensorDict({**terms, self.tensor_keys.z0: z0}, batch_size=batch_size)
         traj_index = tensordict.get(self.tensor_keys.traj_index, None)

@@ -23,14 +23,23 @@ from dataclasses import replace
 
 from .config import LPTConfig, apply_overrides
 
-__all__ = ["PRESETS", "PAPER_MODEL", "get_preset", "preset_for", "fit_horizon", "env_spec_fields"]
+__all__ = ["PRESETS", "PAPER_MODEL", "RETURN_SIGMA", "get_preset", "preset_for", "fit_horizon", "env_spec_fields"]
+
+
+# The return likelihood's sigma in units of the preset's (official) return scale. 0.1 is the value every
+# measured row of docs/results.md trained with (maze2d-umaze, the stitching probe, maze2d-medium, hopper
+# medium-replay, Connect Four): in standard deviations of those datasets' returns it is 0.6-1.2, while
+# LPTConfig's 1.0 is 6 standard deviations of our hopper returns and the return head learned to ignore z
+# there and on Connect Four (docs/results.md, "Hopper medium-replay"; docs/connect_four.md). LPTConfig()
+# keeps 1.0 for data normalised by its own spread (return_scale=None on data of no known family: one std).
+RETURN_SIGMA = 0.1
 
 
 def _preset(name, *, n_layers, n_heads, hidden, context_length, lr, env_target, max_timestep, return_scale,
-            **kw) -> LPTConfig:
+            return_sigma=RETURN_SIGMA, **kw) -> LPTConfig:
     return LPTConfig(name=name, n_layers=n_layers, n_heads=n_heads, hidden=hidden, context_length=context_length,
                      lr=lr, env_target=env_target, max_timestep=max_timestep, return_scale=return_scale,
-                     max_episode_steps=max_timestep, **kw)
+                     max_episode_steps=max_timestep, return_sigma=return_sigma, **kw)
 
 
 # Appendix tables (layers, heads, embedding, K, lr) + official env_targets / max_len / scale.
@@ -85,11 +94,13 @@ _ENV_FAMILIES = {
 }
 
 
-# What the paper's model differs in from the package's defaults (LPTConfig, the module factories): the unit
+# What the paper's model differs in from the package's presets (and LPTConfig, the module factories): the unit
 # action variance of the paper's text and the official code's N(0, 0.02) init of the z pathway, with which
 # the generator learned to ignore z on maze2d-umaze (docs/model.md, "Options that decide whether the plan
-# is used"). The official planner (plan_init="chain") and every size, rate and schedule are the presets' own.
-PAPER_MODEL = {"action_std": 1.0, "latent_init": "gpt"}
+# is used"), and a return sigma of one unit of the official return scale (the paper leaves sigma a
+# hyper-parameter; 1 is the official scale's unit and these presets' value before RETURN_SIGMA). The official
+# planner (plan_init="chain") and every size, rate and schedule are the presets' own.
+PAPER_MODEL = {"action_std": 1.0, "latent_init": "gpt", "return_sigma": 1.0}
 
 
 def get_preset(name: str, *, paper: bool = False, **overrides) -> LPTConfig:

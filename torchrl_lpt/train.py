@@ -243,6 +243,8 @@ class TrainingRun:
             progress = progress and main
         torch.manual_seed(seed)
         loss = build_loss(spec, cfg).to(device or "cpu")
+        # the energy at the sampled z0 is a diagnostic that costs a forward per step: not evaluated here
+        loss.select_out_keys(*(k for k in loss.out_keys if k != "energy_after"))
         if ddp is not None:
             ddp.broadcast_module(loss)
             ddp.seed(seed)

@@ -72,6 +72,37 @@ def test_output_terms_and_z0():
     assert all(p.grad is not None for p in loss.prior.parameters())
 
 
+def test_a_selection_without_energy_after_skips_its_forward_and_changes_nothing_else():
+    torch.manual_seed(0)
+    full, lean = make_loss(), make_loss()
+    lean.load_state_dict(full.state_dict())
+    lean.select_out_keys("loss_action", "loss_return", "energy_before", "return_error")
+    calls = {}
+    for name, loss in (("full", full), ("lean", lean)):
+        calls[name] = 0
+
+        def count(*_, name=name):
+            calls[name] += 1
+
+        loss.prior.register_forward_hook(count)
+    td = batch()
+    outs, grads = {}, {}
+    for name, loss in (("full", full), ("lean", lean)):
+        torch.manual_seed(1)  # the same Langevin noise
+        outs[name] = out = loss(td.clone())
+        (out["loss_action"] + out["loss_return"]).backward()
+        grads[name] = {k: p.grad.clone() for k, p in loss.named_parameters() if p.grad is not None}
+    assert "energy_after" in outs["full"].keys() and "energy_after" not in outs["lean"].keys()
+    # N Langevin evaluations + the MLE pass; the full loss evaluates the prior once more at the result
+    assert calls["full"] == calls["lean"] + 1 == full.langevin_steps + 2
+    for key in ("z0", "loss_action", "loss_return", "energy_before", "return_error"):
+        assert torch.equal(outs["full"][key], outs["lean"][key]), key
+    assert grads["full"].keys() == grads["lean"].keys()
+    for k in grads["full"]:
+        assert torch.equal(grads["full"][k], grads["lean"][k]), k
+    assert "z0" in lean.out_keys  # the chains' key stays in any selection
+
+
 def test_langevin_lowers_the_energy():
     loss = make_loss(langevin_noise=False, langevin_steps=30, langevin_step_size=0.05)
     out = loss(batch())

@@ -139,12 +139,25 @@ def test_the_paper_flavour_of_a_preset_is_the_papers_model_and_nothing_else():
     from torchrl_lpt.presets import PAPER_MODEL, get_preset, preset_for
 
     ours, paper = get_preset("hopper"), get_preset("hopper", paper=True)
-    assert (paper.action_std, paper.latent_init) == (1.0, "gpt") == tuple(PAPER_MODEL.values())
+    assert (paper.action_std, paper.latent_init, paper.return_sigma) == (1.0, "gpt", 1.0)
+    assert (paper.action_std, paper.latent_init, paper.return_sigma) == tuple(PAPER_MODEL.values())
     assert (ours.action_std, ours.latent_init) == (LPTConfig().action_std, LPTConfig().latent_init)
     differ = {k for k, v in ours.to_dict().items() if paper.to_dict()[k] != v}
     assert differ == set(PAPER_MODEL)
     assert preset_for("torchrl_lpt/maze2d-umaze-v0", paper=True).to_dict() == get_preset("maze2d-umaze", paper=True).to_dict()
     assert get_preset("hopper", paper=True, action_std=0.7).action_std == 0.7  # overrides still win
+
+
+def test_every_task_preset_models_the_return_as_every_measured_row_did():
+    """The presets' return sigma is the one of every docs/results.md row (0.1 of the official scale); the
+    generic preset (data normalised by its own spread) keeps LPTConfig's one standard deviation."""
+    from torchrl_lpt.presets import PRESETS, RETURN_SIGMA, get_preset
+
+    assert RETURN_SIGMA == 0.1
+    for name in PRESETS:
+        expected = LPTConfig().return_sigma if name == "generic" else RETURN_SIGMA
+        assert get_preset(name).return_sigma == expected, name
+    assert get_preset("hopper", return_sigma=0.3).return_sigma == 0.3  # an override still wins
 
 
 # Every LPTConfig field that a module, the loss or the actor also takes: (where, its argument's name).
