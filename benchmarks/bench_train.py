@@ -16,7 +16,8 @@ def measure_train(spec: dict) -> dict:
     from .common import config_from_dict
 
     cfg = config_from_dict(spec["cfg"])
-    step = train_step(cfg, spec["generator"], spec["batch"], spec["T"], spec.get("bf16", False))
+    step = train_step(cfg, spec["generator"], spec["batch"], spec["T"], spec.get("bf16", False),
+                      spec.get("langevin_chunk"), spec.get("activation_checkpoint", False))
     base = rss_mb()
     res = measure(step, repeats=spec["repeats"], warmup=spec["warmup"])
     res.update(peak_rss_mb=peak_rss_mb(), base_rss_mb=base)
@@ -73,6 +74,34 @@ def table(*, threads: int = 1, quick: bool = False, tune_malloc: bool = True, is
         "bf16 autocast changes numerics (not the default); the speed-up column compares it with the fp32 "
         "dense-sdpa reference.",
     ]
+    return t, raw
+
+
+def memory_table(*, threads: int = 1, quick: bool = False, isolated: bool = True, cfg: ModelConfig = HOPPER,
+                 batch: int = 16, T: int = 1000, chunk: int = 4, **_) -> tuple[Table, list]:
+    """Peak RSS and CPU time per training step with ``LPTConfig``'s memory options (``langevin_chunk``,
+    ``activation_checkpoint``), under the speed-tuned allocator and under one that gives memory back."""
+    t = Table(f"Memory: training step, batch {batch}, T={T}, {cfg.label()}, {threads} thread(s)",
+              ["options", "allocator", "step CPU s", "peak RSS MB", "RSS over base MB", "CPU vs default"])
+    raw, run = [], runner(isolated)
+    cases = [("default", {}), (f"langevin_chunk={chunk}", dict(langevin_chunk=chunk)),
+             ("activation_checkpoint", dict(activation_checkpoint=True)),
+             (f"langevin_chunk={chunk} + activation_checkpoint", dict(langevin_chunk=chunk, activation_checkpoint=True))]
+    ref = None
+    allocators = ((True, "keeps freed memory (speed)"), ("release", "gives it back (memory)")) if isolated \
+        else ((False, "as the process has it"),)  # in-process (smoke): leave this interpreter's malloc alone
+    for malloc, label in allocators:
+        for name, options in cases if malloc != "release" else cases[::3]:
+            spec = dict(cfg=dataclasses.asdict(cfg), generator="ours", batch=batch, T=T, repeats=1 if quick else 2,
+                        warmup=1, threads=threads, tune_malloc=malloc, **options)
+            r = run("train", spec)
+            ref = ref or r
+            raw.append(dict(spec, cfg=cfg.label(), **r))
+            t.add(name, label, r["cpu_s"], r["peak_rss_mb"], r["peak_rss_mb"] - r["base_rss_mb"],
+                  r["cpu_s"] / ref["cpu_s"])
+    t.notes += ["each row a fresh process; peak RSS: ru_maxrss, after a warm-up step and the timed ones (the "
+                "heap's peak when freed memory is kept); the options do not change the maths (tests/core/"
+                "test_core_loss.py)."]
     return t, raw
 
 

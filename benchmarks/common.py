@@ -71,13 +71,14 @@ def config_from_dict(d: dict) -> ModelConfig:
     return ModelConfig(**d)
 
 
-def setup(threads: int, tune_malloc: bool = True) -> None:
+def setup(threads: int, tune_malloc: bool | str = True) -> None:
     """Per-process set-up: thread count and (optionally) glibc malloc tuning.
 
     Tuning keeps freed memory in the process instead of returning it to the OS, so the
     large activations of a training step are not page-faulted in again at every step
     (what jemalloc/tcmalloc do; worth ~10-40% on big tensors here). Applied equally to
-    every implementation measured.
+    every implementation measured. ``"release"``: the opposite, for memory figures (big blocks go back
+    to the OS when freed, so the peak RSS is the live tensors' peak, not the heap's).
     """
     import torch
 
@@ -85,8 +86,11 @@ def setup(threads: int, tune_malloc: bool = True) -> None:
     if tune_malloc and sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL("libc.so.6")
-            libc.mallopt(-3, 1 << 30)  # M_MMAP_THRESHOLD: serve big blocks from the heap
-            libc.mallopt(-1, (1 << 31) - 1)  # M_TRIM_THRESHOLD: do not give them back
+            if tune_malloc == "release":  # every block over 1 MiB mmapped and given back when freed:
+                libc.mallopt(-3, 1 << 20)  # RSS follows the live tensors (page faults cost time)
+            else:
+                libc.mallopt(-3, 1 << 30)  # M_MMAP_THRESHOLD: serve big blocks from the heap
+                libc.mallopt(-1, (1 << 31) - 1)  # M_TRIM_THRESHOLD: do not give them back
         except OSError:
             pass
 
@@ -149,15 +153,22 @@ def trajectory_batch(cfg: ModelConfig, batch: int, T: int, seed: int = 0):
     }, [batch])
 
 
-def train_step(cfg: ModelConfig, generator: str, batch: int, T: int, bf16: bool = False):
-    """A closure running one training step of ``cfg`` on a fixed random batch ``[batch, T]``."""
+def train_step(cfg: ModelConfig, generator: str, batch: int, T: int, bf16: bool = False,
+               langevin_chunk: int | None = None, activation_checkpoint: bool = False):
+    """A closure running one training step of ``cfg`` on a fixed random batch ``[batch, T]`` (the loss as
+    ``TrainingRun`` has it: no ``energy_after``), optionally with the memory options of ``LPTConfig``."""
     import torch
 
     from torchrl_lpt import LPTLoss
 
     prior, gen, head = build_model(cfg, generator=generator)
+    if activation_checkpoint:
+        gen.module.activation_checkpoint = True
     loss = LPTLoss(prior, gen, head, langevin_steps=cfg.langevin_steps,
-                   langevin_steps_persistent=cfg.langevin_steps)
+                   langevin_steps_persistent=cfg.langevin_steps,
+                   **({"langevin_chunk": langevin_chunk} if langevin_chunk else {}))
+    if "energy_after" in loss.out_keys:  # a tree from before the option: its loss computes it regardless
+        loss.select_out_keys(*(k for k in loss.out_keys if k != "energy_after"))
     opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
     td = trajectory_batch(cfg, batch, T)
 

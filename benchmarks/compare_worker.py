@@ -43,13 +43,19 @@ def _cpu_wall():
 
 
 def task_train(common, cfg, spec: dict) -> dict:
-    """Median CPU / wall seconds of a training step (LPTLoss + backward + Adam) and the process's peak RSS."""
+    """Median CPU / wall seconds of a training step (LPTLoss + backward + Adam) and the process's peak RSS. The
+    loss's outputs are the training loop's (``TrainingRun`` logs no ``energy_after``): a tree whose loss skips
+    an unselected diagnostic is timed without it, an older one pays for it as its training loop did."""
     import torch
 
     from torchrl_lpt import LPTLoss
 
     prior, gen, head = common.build_model(cfg)
     loss = LPTLoss(prior, gen, head, langevin_steps=cfg.langevin_steps, langevin_steps_persistent=cfg.langevin_steps)
+    try:
+        loss.select_out_keys(*(k for k in loss.out_keys if k != "energy_after"))
+    except (RuntimeError, AttributeError):  # a tree whose loss has no select_out_keys: it computes everything
+        pass
     opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
     td = common.trajectory_batch(cfg, spec["batch"], spec["T"])
 

@@ -21,7 +21,8 @@ from benchmarks import bench_act, bench_compile, bench_kernels, bench_profile, b
 from benchmarks.common import HOPPER, HOPPER_SPLIT, TINY, Table, machine_info  # noqa: E402
 
 SECTIONS = ("train", "scaling", "plan_act", "profile", "kernels")
-OPTIONAL = ("compile",)  # run when named in --only: torch.compile against eager (minutes of compiling)
+# run when named in --only: torch.compile against eager (minutes of compiling); the memory options at batch 16
+OPTIONAL = ("compile", "memory")
 
 
 def main(argv=None) -> dict:
@@ -55,6 +56,11 @@ def main(argv=None) -> dict:
     tables, raw = [], {}
     if "train" in only:
         t, raw["train"] = bench_train.table(configs=configs, batches=batches, T=T, **kw)
+        tables.append(t)
+        print(t.text(), flush=True)
+    if "memory" in only:
+        t, raw["memory"] = bench_train.memory_table(cfg=configs[0], batch=batches[-1], T=T,
+                                                    chunk=max(1, batches[-1] // 4), **kw)
         tables.append(t)
         print(t.text(), flush=True)
     if "scaling" in only:

@@ -104,6 +104,9 @@ class LPTConfig:
         sampler: ``"length"`` (official ``sample_by_length``) or ``"uniform"``.
         langevin_steps, langevin_steps_persistent: ``N`` from noise / from a persistent chain.
         langevin_step_size: ``s`` (see the module docstring).
+        langevin_chunk, activation_checkpoint: memory for compute, the same maths (docs/performance.md,
+            "Memory"): the sampler takes ``langevin_chunk`` trajectories at a time (None: the batch), and the
+            generator recomputes its blocks in the MLE backward instead of keeping their activations.
 
     Planning (Algorithm 2):
         plan_langevin_steps, plan_step_size: the planning sampler (official: 20 steps). A return head that
@@ -167,6 +170,8 @@ class LPTConfig:
     langevin_steps: int = _field(15)
     langevin_steps_persistent: int = _field(2)
     langevin_step_size: float = _field(OFFICIAL_LANGEVIN_STEP)
+    langevin_chunk: int | None = _field(None)
+    activation_checkpoint: bool = _field(False)
     # planning
     plan_langevin_steps: int = _field(PLAN_LANGEVIN_STEPS)
     plan_step_size: float = _field(OFFICIAL_LANGEVIN_STEP)
@@ -258,6 +263,11 @@ class LPTConfig:
             ("langevin_steps", self.langevin_steps >= 1, ">= 1"),
             ("langevin_steps_persistent", self.langevin_steps_persistent >= 0, ">= 0"),
             ("langevin_step_size", self.langevin_step_size > 0, "> 0"),
+            ("langevin_chunk", self.langevin_chunk is None or (isinstance(self.langevin_chunk, int)
+                                                              and not isinstance(self.langevin_chunk, bool)
+                                                              and self.langevin_chunk >= 1),
+             "None or an int >= 1 (trajectories per chunk)"),
+            ("activation_checkpoint", isinstance(self.activation_checkpoint, bool), "True or False"),
             # 0: the start is the plan (the best training chain with plan_init='chain', a prior draw with 'noise')
             ("plan_langevin_steps", self.plan_langevin_steps >= 0, ">= 0"),
             ("plan_step_size", self.plan_step_size > 0, "> 0"),

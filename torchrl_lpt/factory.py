@@ -84,7 +84,7 @@ def make_lpt_modules(spec: dict, cfg: LPTConfig, **generator_kwargs):
         hidden=cfg.hidden, n_layers=cfg.n_layers, n_heads=cfg.n_heads, discrete=spec["discrete"],
         action_low=None if bound is None else -bound, action_high=bound, max_timestep=cfg.max_timestep,
         obs_loc=spec["obs_loc"], obs_scale=spec["obs_scale"], dropout=cfg.dropout, action_std=cfg.action_std,
-        latent_init=cfg.latent_init, attention=cfg.attention,
+        latent_init=cfg.latent_init, attention=cfg.attention, activation_checkpoint=cfg.activation_checkpoint,
         **generator_kwargs,
     )
     scale = return_scale(spec, cfg)
@@ -141,7 +141,7 @@ def build_loss(spec: dict, cfg: LPTConfig, **loss_kwargs) -> LPTLoss:
     return LPTLoss(*make_lpt_modules(spec, cfg), langevin_steps=cfg.langevin_steps,
                    langevin_steps_persistent=cfg.langevin_steps_persistent,
                    langevin_step_size=cfg.langevin_step_size,
-                   return_weight=cfg.return_weight, **loss_kwargs)
+                   return_weight=cfg.return_weight, langevin_chunk=cfg.langevin_chunk, **loss_kwargs)
 
 
 def make_optimizer(loss: nn.Module, cfg: LPTConfig) -> torch.optim.Optimizer:

@@ -32,7 +32,7 @@ from tensordict.utils import NestedKey
 
 from .modules.wiring import find_part, output_key, single_in_key
 
-__all__ = ["langevin_sample", "LangevinResult", "standard_normal_log_prob", "plan_log_prob", "infer_plan",
+__all__ = ["langevin_sample", "LangevinResult", "RowChunks", "standard_normal_log_prob", "plan_log_prob", "infer_plan",
            "check_plan_target", "posterior_chains", "crop_batch", "MAX_TARGET_SCALES",
            "OFFICIAL_LANGEVIN_STEP", "PLAN_LANGEVIN_STEPS"]
 
@@ -43,6 +43,33 @@ PLAN_LANGEVIN_STEPS = 20  # Algorithm 2's N (official code)
 # return head was fit on (official scales put data returns within a few units); its guidance
 # gradient grows with the distance and throws z0 far out of the prior (|z0| ~ 1e5 at y = 1e6).
 MAX_TARGET_SCALES = 100.0
+
+
+class RowChunks:
+    """``z0 -> log pi(z0)`` ``[B]`` as independent row chunks: ``parts`` is ``[(rows, log_pi_rows)]`` with
+    ``rows`` slices covering ``0..B``. Where each row's value depends on its own row only (the trajectories
+    of a batch, given their ``z0``), :func:`langevin_sample` takes the gradient chunk by chunk, so autograd
+    holds one chunk's graph at a time; the values and gradients are the same as of the whole batch."""
+
+    def __init__(self, parts: list[tuple[slice, Callable[[torch.Tensor], torch.Tensor]]]):
+        self.parts = parts
+
+    def __call__(self, z0: torch.Tensor) -> torch.Tensor:
+        return torch.cat([fn(z0[rows]) for rows, fn in self.parts])
+
+
+def _value_and_grad(log_prob_fn, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(log pi(z) detached, grad_z log pi(z))``; a :class:`RowChunks` target one chunk at a time."""
+    parts = log_prob_fn.parts if isinstance(log_prob_fn, RowChunks) else [(slice(None), log_prob_fn)]
+    values, grads = [], []
+    for rows, fn in parts:
+        zc = z[rows].detach().requires_grad_(True)
+        with torch.enable_grad():
+            lp = fn(zc)
+            (grad,) = torch.autograd.grad(lp.sum(), zc)
+        values.append(lp.detach())
+        grads.append(grad)
+    return (values[0], grads[0]) if len(parts) == 1 else (torch.cat(values), torch.cat(grads))
 
 
 @dataclass
@@ -122,7 +149,8 @@ def langevin_sample(
     """Run ``n_steps`` of Langevin dynamics on ``log_prob_fn`` from ``z0``.
 
     Args:
-        log_prob_fn: ``[B, *latent_shape] -> [B]`` unnormalised log density.
+        log_prob_fn: ``[B, *latent_shape] -> [B]`` unnormalised log density (a :class:`RowChunks` is
+            differentiated one chunk at a time).
         z0: ``[B, *latent_shape]`` starting point (e.g. a persistent chain or noise).
 
     Keyword Args:
@@ -141,12 +169,9 @@ def langevin_sample(
     lp_init = None
     view = (-1,) + (1,) * (z.ndim - 1)
     for k in range(n_steps):
-        z.requires_grad_(True)
-        with torch.enable_grad():
-            lp = log_prob_fn(z)
-            (grad,) = torch.autograd.grad(lp.sum(), z)
+        lp, grad = _value_and_grad(log_prob_fn, z)
         if lp_init is None:
-            lp_init = lp.detach()
+            lp_init = lp
         if grad_clip is not None:
             norm = grad.flatten(1).norm(dim=1).view(view)
             grad = grad * (grad_clip / norm.clamp_min(grad_clip))

@@ -11,7 +11,8 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from .langevin import OFFICIAL_LANGEVIN_STEP, eval_mode, frozen_parameters, langevin_sample, standard_normal_log_prob
+from .langevin import (OFFICIAL_LANGEVIN_STEP, RowChunks, eval_mode, frozen_parameters, langevin_sample,
+                       standard_normal_log_prob)
 from .modules.wiring import find_part, latent_key, single_in_key
 
 __all__ = ["LPTLoss"]
@@ -29,6 +30,13 @@ class _Batch(NamedTuple):
     mask: torch.Tensor | None  # [B, T] bool
     action_mask: torch.Tensor | None
     n_valid: torch.Tensor  # number of valid steps in the batch (a 0-dim tensor: no host sync)
+
+
+def _rows(batch: _Batch, rows: slice) -> _Batch:
+    """The trajectories ``rows`` of ``batch`` (views; ``n_valid`` stays the batch's)."""
+    pick = (lambda x: None if x is None else x[rows])
+    return _Batch(batch.modules_td[rows], batch.action[rows], batch.y[rows], pick(batch.mask),
+                  pick(batch.action_mask), batch.n_valid)
 
 
 def _check_right_padded(mask: torch.Tensor, key) -> None:
@@ -103,6 +111,9 @@ class LPTLoss(LossModule):
             same, so its mean over the batch is the ``"mean"`` loss and its sum the ``"sum"``
             loss), ``loss_return[i] = -return_weight * log p_gamma(y_i | z_i)`` and the
             diagnostics per trajectory.
+        langevin_chunk (int, optional): the sampler evaluates the batch this many trajectories at a time
+            (each trajectory's posterior is its own: the same ``z0``, to float rounding), so its memory is
+            one chunk's graph instead of the batch's. Default None: the whole batch at once.
         check_inputs (bool): validate shapes, keys and finiteness (host syncs). Default True. Under
             ``torch.compile`` the value checks (finite returns, right-padded masks) are skipped: they
             are data-dependent; shapes and dtypes are still checked.
@@ -185,6 +196,7 @@ class LPTLoss(LossModule):
         return_weight: float = 0.25,
         reduction: str | None = None,
         check_inputs: bool = True,
+        langevin_chunk: int | None = None,
     ):
         super().__init__()
         # references to parts of the modules, not registered again (the state_dict stays the modules')
@@ -205,6 +217,10 @@ class LPTLoss(LossModule):
                 f"langevin_steps must be >= 1 and langevin_steps_persistent >= 0, "
                 f"got {langevin_steps}, {langevin_steps_persistent}"
             )
+        if langevin_chunk is not None and (isinstance(langevin_chunk, bool) or not isinstance(langevin_chunk, int)
+                                           or langevin_chunk < 1):
+            raise ValueError(f"langevin_chunk must be None or an int >= 1 (trajectories per chunk), got {langevin_chunk!r}")
+        self.langevin_chunk = langevin_chunk
         reduction = "mean" if reduction is None else reduction
         if reduction not in REDUCTIONS:
             raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
@@ -444,9 +460,15 @@ class LPTLoss(LossModule):
         # freezing the parameters only spares autograd their saved tensors (the sampler differentiates
         # with respect to z0 alone); dynamo cannot trace requires_grad_ on parameters: not compiled
         frozen = contextlib.nullcontext() if _compiling() else frozen_parameters(*modules)
+        chunk = self.langevin_chunk
         with eval_mode(*modules), frozen:
+            if chunk is None or chunk >= B:
+                target = self._target(batch)
+            else:  # one chunk's graph at a time (RowChunks): a trajectory's posterior does not read the others
+                chunks = [slice(i, min(i + chunk, B)) for i in range(0, B, chunk)]
+                target = RowChunks([(rows, self._target(_rows(batch, rows))) for rows in chunks])
             return langevin_sample(
-                self._target(batch),
+                target,
                 z_init,
                 n_steps=n_steps,
                 step_size=self.langevin_step_size,

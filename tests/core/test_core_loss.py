@@ -103,6 +103,47 @@ def test_a_selection_without_energy_after_skips_its_forward_and_changes_nothing_
     assert "z0" in lean.out_keys  # the chains' key stays in any selection
 
 
+def test_langevin_in_chunks_and_recomputed_blocks_change_nothing_but_memory():
+    """The sampler over row chunks (each trajectory's posterior reads its own row) and the generator's
+    activation checkpointing (dropout replayed) give the same z0, losses and gradients as the plain loss."""
+    LAT = LATENT
+
+    def build(**gen_kw):
+        torch.manual_seed(0)
+        gen = make_trajectory_generator(3, 2, latent_shape=LAT, context_length=3, hidden=16, n_layers=2, n_heads=2,
+                                        max_timestep=32, dropout=0.2, **gen_kw)
+        return gen, make_prior(LAT, dim=4, dim_mults=(1, 2)), make_return_head(LAT, hidden=16)
+
+    gen, prior, head = build()
+    plain = LPTLoss(prior, gen, head)
+    gen, prior, head = build(activation_checkpoint=True)
+    lean = LPTLoss(prior, gen, head, langevin_chunk=2)
+    td = batch(B=5)  # chunks of 2, 2 and 1
+    results = {}
+    for name, loss in (("plain", plain), ("lean", lean)):
+        loss.train()
+        torch.manual_seed(3)
+        out = loss(td.clone())
+        (out["loss_action"] + out["loss_return"]).backward()
+        results[name] = out, {k: p.grad for k, p in loss.named_parameters() if p.grad is not None}
+    (a, ga), (b, gb) = results["plain"], results["lean"]
+    for key in ("z0", "loss_action", "loss_return", "energy_before", "energy_after"):
+        torch.testing.assert_close(a[key], b[key], rtol=1e-6, atol=1e-6, msg=key)
+    assert ga.keys() == gb.keys()
+    for k in ga:
+        torch.testing.assert_close(ga[k], gb[k], rtol=1e-6, atol=1e-7, msg=k)
+    # what autograd keeps of a training forward of the generator: the blocks' activations only without
+    saved = {}
+    for name, loss in (("plain", plain), ("lean", lean)):
+        sizes = []
+        with torch.autograd.graph.saved_tensors_hooks(lambda t: sizes.append(t.numel()) or t, lambda t: t):
+            loss.trajectory_generator.module(td["observation"], td["action"], torch.randn(5, *LAT))
+        saved[name] = sum(sizes)
+    assert saved["lean"] < saved["plain"] / 2, saved
+    with pytest.raises(ValueError, match="langevin_chunk"):
+        LPTLoss(prior, gen, head, langevin_chunk=0)
+
+
 def test_langevin_lowers_the_energy():
     loss = make_loss(langevin_noise=False, langevin_steps=30, langevin_step_size=0.05)
     out = loss(batch())

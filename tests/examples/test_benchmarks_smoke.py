@@ -22,6 +22,14 @@ def test_benchmark_suite_smoke(tmp_path):
     assert any("z inference" in t for t in targets)
 
 
+def test_memory_benchmark_runs_every_option_on_the_tiny_model(tmp_path):
+    result = main(["--smoke", "--only", "memory", "--out", str(tmp_path)])
+    rows = result["raw"]["memory"]
+    assert [(r.get("langevin_chunk"), r.get("activation_checkpoint", False)) for r in rows] == [
+        (None, False), (1, False), (None, True), (1, True)]  # chunk = batch // 4 of the smoke batch (2)
+    assert all(r["cpu_s"] > 0 and r["peak_rss_mb"] > 0 for r in rows)
+
+
 @pytest.mark.slow
 def test_memmap_benchmark_samples_the_same_rows_from_disk_and_memory():
     from benchmarks.bench_memmap import main as bench_memmap

@@ -31,6 +31,7 @@ import torch
 import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from .attention import flex_attention_available, flex_window_attention, sliding_window_attention
 from .fastpaths import MaskDropout, prefix_log_prob_fn
@@ -156,6 +157,9 @@ class TrajectoryGenerator(nn.Module):
             embedding stays), per step, so that ``z`` has to carry more. 0 (default): the paper's model.
             *Experimental*: kept for study, not an :class:`~torchrl_lpt.config.LPTConfig` field (on
             maze2d-umaze 0.5 made the plan carry more and the policy act worse).
+        activation_checkpoint: in training, keep only each block's input for the backward and recompute the
+            block there (``torch.utils.checkpoint``, dropout replayed: the same gradients): the MLE pass's
+            memory falls to about one block's activations, at one more forward of the blocks. Default False.
         attention: the windowed self-attention's kernel. ``"auto"`` (default): ``flex_attention`` on CUDA,
             the blocked kernel of :mod:`.attention` on the CPU; ``"blocked"`` / ``"flex"``: that one
             everywhere (flex has no CPU backward in torch 2.13). The KV-cache step is dense either way.
@@ -167,7 +171,8 @@ class TrajectoryGenerator(nn.Module):
                  action_high: torch.Tensor | float | None = None, attention_window: int | None = None,
                  max_timestep: int = 1000, obs_loc: torch.Tensor | None = None,
                  obs_scale: torch.Tensor | None = None, dropout: float = 0.1, action_std: float = 0.5,
-                 latent_init: str = "default", action_token_dropout: float = 0.0, attention: str = "auto"):
+                 latent_init: str = "default", action_token_dropout: float = 0.0, attention: str = "auto",
+                 activation_checkpoint: bool = False):
         super().__init__()
         for ok, problem in [
             (attention in ATTENTION_BACKENDS, f"attention must be one of {ATTENTION_BACKENDS}, got {attention!r}"),
@@ -185,6 +190,7 @@ class TrajectoryGenerator(nn.Module):
             if not ok:
                 raise ValueError(problem)
         self.action_std, self.action_token_dropout = float(action_std), float(action_token_dropout)
+        self.activation_checkpoint = bool(activation_checkpoint)
         self.obs_dim, self.action_dim, self.discrete = obs_dim, action_dim, discrete
         self.latent_shape, self.context_length, self.max_timestep = tuple(latent_shape), context_length, max_timestep
         if attention_window is not None:
@@ -267,8 +273,12 @@ class TrajectoryGenerator(nn.Module):
         x = self.embed_tokens(observation, action, timestep)  # (B, 2T, h)
         zt = self.embed_z(z)  # (B, n_z, h)
         last = len(self.blocks) - 1
+        recompute = self.activation_checkpoint and self.training and torch.is_grad_enabled()
         for i, block in enumerate(self.blocks):
-            x = block(x, zt, state_only=i == last)  # (B, 2T, h); after the last block (B, T, h)
+            if recompute:
+                x = checkpoint(block, x, zt, i == last, use_reentrant=False)
+            else:
+                x = block(x, zt, state_only=i == last)  # (B, 2T, h); after the last block (B, T, h)
         return self.action_output(x)
 
     def log_prob(self, observation: torch.Tensor, action: torch.Tensor, z: torch.Tensor,

@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The recommended LPT on data no one tuned on, at equal compute (issue #27, items 4-5).
+#
+#   bash experiments/untuned.sh [OUT] [STEPS] [DATASET ...]
+#   (defaults: runs/untuned, 1000, the four datasets below)
+#
+# No flag beyond the dataset and the budget: the presets' defaults (docs/results.md, "The recommended
+# defaults"), the small CPU profile, the paper's planner. Per dataset: the data (D4RL's recipe, our
+# generators), then experiments/equal_compute.py with LPT and DT-final, DT-RTG and BC, each baseline trained
+# for 3x LPT's training CPU time (--extend 3: the curves show where they plateau), evaluated at 4 points
+# along LPT's budget and beyond. On the locomotion data the reward-based baselines (CQL on dense and delayed
+# rewards) run at equal gradient steps through the example (equal_compute.py does not train them).
+#
+# Budget, from the CPU seconds per LPT step measured here (1 thread, alone on the machine): ~1.0 s on
+# maze2d-umaze-stitch and maze2d-medium (horizons 300 / 600), ~1.0-1.5 s on hopper medium-replay; a seed
+# then takes LPT's budget B ~ STEPS s, the three baselines 3 x 3B and the evaluations ~0.5B: ~10.5 B, i.e.
+# ~3 h of CPU per seed at STEPS=1000 and ~60 h for 5 seeds x 4 datasets on one core (maze2d-large, horizon
+# 800 and 4 layers, more). Run one job per core (give each a disjoint --seeds list and the same OUT); a
+# stopped job continues with the seeds it has not finished (--resume semantics of equal_compute.py).
+set -euo pipefail
+OUT=${1:-runs/untuned}
+STEPS=${2:-1000}
+shift $(( $# > 2 ? 2 : $# ))
+DATASETS=("${@:-maze2d-medium-stitch maze2d-large walker2d-medium-replay halfcheetah-medium-replay}")
+SEEDS=${SEEDS:-"0 1 2 3 4"}
+for name in ${DATASETS[@]}; do
+    case "$name" in
+        maze2d-*) python -m torchrl_lpt.data generate "$name" --steps 200000; EPISODES=20; ENVS=10 ;;
+        *) python -m torchrl_lpt.data generate "$name"; EPISODES=10; ENVS=5 ;;
+    esac
+    python experiments/equal_compute.py --dataset "torchrl_lpt/$name-v0" --steps "$STEPS" --points 4 \
+        --extend 3 --seeds $SEEDS --eval-episodes "$EPISODES" --n-envs "$ENVS" --out "$OUT/$name" \
+        --baseline dt --baseline dt-rtg --baseline bc
+    case "$name" in
+        maze2d-*) ;;
+        *) python examples/lpt_d4rl.py --dataset "torchrl_lpt/$name-v0" --steps 0 --seeds $SEEDS \
+               --eval-episodes "$EPISODES" --n-envs "$ENVS" --baseline cql --rewards both --threads 1 \
+               --out "$OUT/$name/cql" --resume --no-plots cql.train_steps=$((STEPS * 5)) ;;
+    esac
+done
