@@ -23,7 +23,7 @@ for name in "${DATASETS[@]}"; do
     python examples/lpt_d4rl.py --dataset "torchrl_lpt/$name-v0" --seeds 0 1 2 3 4 --steps "$STEPS" \
         --eval-episodes 10 --n-envs 5 --baseline dt --baseline dt-rtg --baseline bc --baseline cql \
         --rewards both --threads 1 --out "$OUT/$name" --resume --no-plots \
-        lr=3e-4 return_sigma=0.1 dt.train_steps=$((STEPS * 5 / 3)) cql.train_steps=$((STEPS * 25 / 3))
+        lr=3e-4 dt.train_steps=$((STEPS * 5 / 3)) cql.train_steps=$((STEPS * 25 / 3))
     python experiments/aggregate.py "$OUT/$name" --paired LPT-EI --out "$OUT/$name/summary.md" \
         --plot "$OUT/$name/scores.png"
 done

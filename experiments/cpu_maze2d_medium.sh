@@ -15,7 +15,7 @@ for name in maze2d-medium maze2d-medium-stitch; do
     python examples/lpt_d4rl.py --dataset "torchrl_lpt/$name-v0" --steps "$STEPS" --target-return data_max \
         --eval-episodes 20 --n-envs 10 --seeds 0 1 2 3 4 --baseline dt --baseline dt-rtg --baseline bc \
         --out "$OUT/$name" --resume --no-plots \
-        return_sigma=0.1 dt.train_steps="$STEPS" bc.train_steps=$((STEPS * 5))
+        dt.train_steps="$STEPS" bc.train_steps=$((STEPS * 5))
     python experiments/aggregate.py "$OUT/$name" --paired LPT-EI --out "$OUT/$name/summary.md" \
         --plot "$OUT/$name/scores.png"
 done

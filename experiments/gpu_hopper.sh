@@ -12,8 +12,9 @@
 # Budget: on 2 shared CPU cores the small profile (batch 16) took ~1.1 s per step (experiments/LOG.md);
 # the paper profile is ~30x the tokens per step. Time it first:  bash experiments/gpu_hopper.sh runs/probe 2
 # The plan diagnostics after each seed say whether planning reaches the best trajectories'
-# behaviour (plan_gain_top > 0), which the CPU runs lacked. return_sigma=0.1: the return term at our data's
-# scale (returns spread 169; the official return_scale=1000 was chosen for D4RL's ~1 000); docs/results.md, "Hopper medium-replay".
+# behaviour (plan_gain_top > 0), which the CPU runs lacked. The recommended defaults (docs/results.md, "The
+# recommended defaults": return_sigma=0.1 of the official scale among them) need no flag. If a batch of 500
+# does not fit the GPU: langevin_chunk=100 activation_checkpoint=True (the same maths, docs/performance.md, "Memory").
 set -euo pipefail
 OUT=${1:-runs/gpu_hopper}
 STEPS=${2:-20000}
@@ -21,5 +22,5 @@ python -m torchrl_lpt.data generate hopper-medium-replay
 python examples/lpt_d4rl.py --dataset torchrl_lpt/hopper-medium-replay-v0 --profile paper --device cuda \
     --steps "$STEPS" --seeds 0 1 2 3 4 --eval-episodes 50 --n-envs 25 --threads 4 \
     --baseline dt --baseline dt-rtg --baseline bc --baseline cql --rewards both --out "$OUT" --resume \
-    return_sigma=0.1 dt.train_steps="$STEPS" bc.train_steps="$STEPS" cql.train_steps=$((STEPS * 10))
+    dt.train_steps="$STEPS" bc.train_steps="$STEPS" cql.train_steps=$((STEPS * 10))
 python experiments/aggregate.py "$OUT" --out "$OUT/summary.md"

@@ -21,5 +21,5 @@ MAZE=${3:-maze2d-umaze}
 python examples/lpt_d4rl.py --dataset "$MAZE" --dataset-steps 1000000 --profile paper --device cuda \
     --steps "$STEPS" --seeds 0 1 2 3 4 --eval-episodes 50 --n-envs 25 --threads 4 \
     --baseline dt --baseline dt-rtg --baseline bc --out "$OUT" --resume \
-    return_sigma=0.1 dt.train_steps="$STEPS" bc.train_steps="$STEPS"
+    dt.train_steps="$STEPS" bc.train_steps="$STEPS"
 python experiments/aggregate.py "$OUT" --out "$OUT/summary.md"
