@@ -74,7 +74,9 @@ class LPTOptimizationStepper(OptimizationStepper):
 
     The trainer's ``loss_module`` must be an :class:`~torchrl_lpt.LPTLoss` and its ``optimizer`` the
     one to step. :meth:`step` returns the detached batch means of the ``loss_*`` terms and the
-    ``return_error`` diagnostic, which the ``Trainer`` averages and logs.
+    ``return_error`` diagnostic, which the ``Trainer`` averages and logs; the loss's ``energy_after`` is not
+    read, so ``loss.select_out_keys("loss_action", "loss_return", "energy_before", "return_error")`` saves
+    its forward (~8-10 % of a step), as :class:`~torchrl_lpt.train.TrainingRun` does.
     """
 
     def __init__(self, replay_buffer, *, grad_clip: float | None = None, scheduler=None):
