@@ -155,7 +155,13 @@ def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, targe
         per_step = (ticks[25] - ticks[5]) / 20
         cap = min(args.max_steps, int(1.5 * budget * args.extend / per_step) + 100)
         clock = None
-        train_fn(data, bcfg, steps=cap, seed=seed, progress=True, callback=callback)
+        result = train_fn(data, bcfg, steps=cap, seed=seed, progress=True, callback=callback)
+        if todo:  # the cap came first (the probe's cost per step was high): the last weights, at the CPU they had
+            cpu = clock()
+            print(f"seed {seed} {label}: the step cap ({cap}) came at {cpu:.0f} CPU s, before the point at "
+                  f"{todo[0]:.0f}; recording the final weights as that point", flush=True)
+            policy = result.policy(target) if module == "dt" else result.policy()
+            record(label, len(marks) - len(todo) + 1, cap, cpu, evaluate(policy, make_env, **eval_kw))
     return rows
 
 

@@ -93,3 +93,19 @@ def test_a_tiny_run_end_to_end(tmp_path, monkeypatch):
     assert set(by) == {"LPT-EI", "LPT", "BC"}
     assert by["BC"]["cpu_s"] >= by["LPT-EI"]["cpu_s"] and by["BC"]["step"] > 3  # BC's steps are cheaper
     assert torch.get_num_threads() == 1
+
+
+@pytest.mark.slow
+def test_a_baseline_stopped_by_its_step_cap_still_has_its_budget_point(tmp_path, monkeypatch, capsys):
+    """--max-steps below what fits in the budget: the baseline's last weights are evaluated as the budget point,
+    at the CPU seconds they reached (the summary reads the budget point of every method and seed)."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    ec = load_example("equal_compute", "experiments")
+    out = tmp_path / "run"
+    ec.main(["--dataset", "maze2d-umaze", "--dataset-steps", "2000", "--steps", "3", "--points", "1",
+             "--eval-episodes", "1", "--n-envs", "1", "--baseline", "bc", "--max-steps", "2", "--out", str(out)])
+    rows = json.loads((out / "seed0" / "curves.json").read_text())
+    bc = [r for r in rows if r["method"] == "BC"]
+    lpt = next(r for r in rows if r["method"] == "LPT-EI")
+    assert [(r["point"], r["step"]) for r in bc] == [(1, 2)] and bc[0]["cpu_s"] < lpt["cpu_s"]
+    assert "the step cap (2) came at" in capsys.readouterr().out
