@@ -78,9 +78,10 @@ def table(*, threads: int = 1, quick: bool = False, tune_malloc: bool = True, is
 
 
 def memory_table(*, threads: int = 1, quick: bool = False, isolated: bool = True, cfg: ModelConfig = HOPPER,
-                 batch: int = 16, T: int = 1000, chunk: int = 4, **_) -> tuple[Table, list]:
+                 batch: int = 16, T: int = 1000, chunk: int = 4, tune_malloc: bool = True) -> tuple[Table, list]:
     """Peak RSS and CPU time per training step with ``LPTConfig``'s memory options (``langevin_chunk``,
-    ``activation_checkpoint``), under the speed-tuned allocator and under one that gives memory back."""
+    ``activation_checkpoint``), under the speed-tuned allocator and under one that gives memory back
+    (the table sets both itself: ``tune_malloc``, the other sections' setting, is not read)."""
     t = Table(f"Memory: training step, batch {batch}, T={T}, {cfg.label()}, {threads} thread(s)",
               ["options", "allocator", "step CPU s", "peak RSS MB", "RSS over base MB", "CPU vs default"])
     raw, run = [], runner(isolated)

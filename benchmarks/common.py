@@ -167,8 +167,7 @@ def train_step(cfg: ModelConfig, generator: str, batch: int, T: int, bf16: bool 
     loss = LPTLoss(prior, gen, head, langevin_steps=cfg.langevin_steps,
                    langevin_steps_persistent=cfg.langevin_steps,
                    **({"langevin_chunk": langevin_chunk} if langevin_chunk else {}))
-    if "energy_after" in loss.out_keys:  # a tree from before the option: its loss computes it regardless
-        loss.select_out_keys(*(k for k in loss.out_keys if k != "energy_after"))
+    loss.select_out_keys(*(k for k in loss.out_keys if k != "energy_after"))  # TrainingRun's outputs
     opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
     td = trajectory_batch(cfg, batch, T)
 
