@@ -88,30 +88,35 @@ def make_lpt_modules(spec: dict, cfg: LPTConfig, **generator_kwargs):
         **generator_kwargs,
     )
     scale = return_scale(spec, cfg)
-    warn_far_return_scale(scale, spec)
+    warn_far_return_scale(scale, spec, sigma=cfg.return_sigma)
     head = make_return_head(latent, hidden=cfg.return_hidden, sigma=cfg.return_sigma,
                             return_loc=spec["return_loc"], return_scale=scale)
     return prior, gen, head
 
 
-# A return scale this many times larger or smaller than the returns' spread is a slip, not a choice:
+# A return likelihood this many times wider or narrower than the returns' spread is a slip, not a choice:
 # the return term then either drowns the trajectory term or says nothing about z.
 FAR_RETURN_SCALE = 10.0
 
 
-def warn_far_return_scale(scale: float, spec: dict) -> None:
-    """Warn when the return head's ``scale`` is over :data:`FAR_RETURN_SCALE` times the training returns'
-    standard deviation, or under a :data:`FAR_RETURN_SCALE`-th of it (``spec["return_std"]``, data units)."""
+def warn_far_return_scale(scale: float, spec: dict, sigma: float = 1.0) -> None:
+    """Warn when the return head's standard deviation in return units, ``sigma * scale`` (``return_sigma``
+    times ``return_scale``), is over :data:`FAR_RETURN_SCALE` times the training returns' standard deviation
+    (``spec["return_std"]``, data units), or under a :data:`FAR_RETURN_SCALE`-th of it. A preset's official
+    scale with its ``return_sigma=0.1`` (10 return units of maze2d's 100) is then quiet on returns that spread
+    by 9, and the paper's ``return_sigma=1`` on the same data is not."""
     std = spec.get("return_std")
-    if not std or not scale:
+    if not std or not scale or not sigma:
         return
-    ratio = scale / std
+    width = sigma * scale
+    ratio = width / std
     if ratio > FAR_RETURN_SCALE or ratio < 1 / FAR_RETURN_SCALE:
         warnings.warn(
-            f"return_scale {scale:g} is {ratio:.3g}x the training returns' standard deviation {std:g} "
-            f"(data {spec.get('source', '?')!r}): the return head's sigma (return_sigma, in units of the scale) is "
-            f"then far from the returns' spread. Set return_scale to a number near {std:.3g} (or 'std') unless this "
-            "is the paper's setting you mean to reproduce", UserWarning, stacklevel=3)
+            f"return_sigma x return_scale = {sigma:.3g} x {scale:.4g} = {width:.4g} is {ratio:.3g}x the training "
+            f"returns' standard deviation {std:.4g} (data {spec.get('source', '?')!r}): the return head's spread is "
+            f"then far from the returns'. Set return_scale (or return_sigma) so that their product is near "
+            f"{std:.3g} (return_scale='std' with return_sigma=1 is that) unless this is the paper's setting you "
+            "mean to reproduce", UserWarning, stacklevel=3)
 
 
 def return_scale(spec: dict, cfg: LPTConfig) -> float:

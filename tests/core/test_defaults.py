@@ -121,18 +121,25 @@ def test_every_source_without_a_scale_of_its_own_takes_the_returns_mean_and_std(
     assert (flat.return_loc, flat.return_scale) == (pytest.approx(3.0), 1.0)
 
 
-def test_a_return_scale_far_from_the_returns_spread_warns_and_one_near_it_does_not():
+def test_a_return_likelihood_far_from_the_returns_spread_warns_and_one_near_it_does_not():
     data = TrajectoryDataset.from_episodes(_episodes([-300.0, -250.0, -100.0, -50.0]))  # std 103
     spec = dataset_spec(data)
-    with pytest.warns(UserWarning, match="return_scale 1 is .*standard deviation"):
+    with pytest.warns(UserWarning, match=r"1 x 1 = 1 is 0.0097x the training returns' standard deviation 103.1"):
         make_lpt_modules(spec, LPTConfig(return_scale=1.0))
-    with pytest.warns(UserWarning, match="return_scale 100000 is"):
+    with pytest.warns(UserWarning, match=r"1 x 1e\+05 = 1e\+05 is 970x"):
         make_lpt_modules(spec, LPTConfig(return_scale=1e5))
+    # what is compared is the head's width, return_sigma x return_scale: a wide scale with a narrow sigma
+    # (a task preset's 0.1 of its official scale) is near the spread, the same scale at sigma 1 is not
+    with pytest.warns(UserWarning, match=r"1 x 2000 = 2000 is 19.4x"):
+        make_lpt_modules(spec, LPTConfig(return_scale=2000.0))
+    with pytest.warns(UserWarning, match=r"0.001 x 103.1 = 0.1031 is 0.001x"):
+        make_lpt_modules(spec, LPTConfig(return_scale="std", return_sigma=0.001))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         make_lpt_modules(spec, LPTConfig(return_scale=spec["return_std"] * FAR_RETURN_SCALE * 0.9))
         make_lpt_modules(spec, LPTConfig(return_scale="std"))
         make_lpt_modules(spec, LPTConfig(return_scale=None))
+        make_lpt_modules(spec, LPTConfig(return_scale=2000.0, return_sigma=0.1))
 
 
 def test_the_paper_flavour_of_a_preset_is_the_papers_model_and_nothing_else():
