@@ -40,6 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
 METHODS = {"dt": "DT-final", "dt-rtg": "DT-RTG", "bc": "BC"}
+STEER = "LPT y=0"  # LPT's last point replayed with plans for y = 0 (plan steers); not a method of the table
 
 
 def parse_args(argv=None):
@@ -58,6 +59,10 @@ def parse_args(argv=None):
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--n-envs", type=int, default=10)
     p.add_argument("--out", default="runs/equal_compute")
+    p.add_argument("--no-diagnose", dest="diagnose", action="store_false",
+                   help="skip what follows LPT's last point outside every clock: its checkpoint "
+                        "(OUT/seed{N}/checkpoint.pt), the plan diagnostics on the held-out trajectories and "
+                        "'plan steers' (LPT on the same episode starts planned for y = 0)")
     p.add_argument("--summarize", metavar="OUT", default=None, help="only write OUT's table and figure")
     p.add_argument("overrides", nargs="*", help="key=value (LPTConfig), dt.key=value, bc.key=value")
     args = p.parse_args(argv)
@@ -85,9 +90,12 @@ class CpuClock:
         self.off += time.process_time() - since
 
 
-def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, target, make_env) -> list[dict]:
+def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, target, make_env, heldout=None,
+             seed_dir: Path | None = None) -> tuple[list[dict], dict | None]:
+    """The rows of one seed and, with ``args.diagnose``, LPT's plan diagnostics (``PlanDiagnostics.to_dict``)."""
     import torch
 
+    from torchrl_lpt.diagnostics import diagnose_run
     from torchrl_lpt.eval import evaluate
     from torchrl_lpt.factory import make_actor
     from torchrl_lpt.planning import PlanStart
@@ -105,7 +113,8 @@ def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, targe
 
     # 1. LPT, Algorithm 1 as the example runs it; evaluated at evenly spaced steps
     at = {round(args.steps * (i + 1) / args.points): i + 1 for i in range(args.points)}
-    run = TrainingRun(dataset, cfg, steps=args.steps, seed=seed, progress=True)
+    ckpt = seed_dir / "checkpoint.pt" if args.diagnose and seed_dir is not None else None
+    run = TrainingRun(dataset, cfg, steps=args.steps, seed=seed, progress=True, checkpoint=ckpt)
     clock = CpuClock()
     for step in run:
         sample = run.replay_buffer.sample()
@@ -126,6 +135,18 @@ def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, targe
             run.loss.train()
             clock.resume(since)
     budget = rows[-1]["cpu_s"]
+    diagnostics = None
+    if args.diagnose:  # outside every clock: LPT's training is over, the baselines' has not begun
+        run.save(args.steps)
+        run.loss.eval()
+        # plan steers: the same episode starts (the evaluation's seed) planned for y = 0, LPT's weight
+        actor = make_actor(run.loss, cfg, target_return=0.0, guidance_weight=cfg.guidance_weight, plan_start=start)
+        record(STEER, args.points, args.steps, budget, evaluate(actor, make_env, **eval_kw))
+        print(f"seed {seed}: plan diagnostics (a minute or more on a CPU) ...", flush=True)
+        found = diagnose_run(run.loss, cfg, dataset, target_return=target, plan_start=start, heldout=heldout,
+                             seed=seed, guidance_weights=(cfg.guidance_weight,))
+        diagnostics = found[0].to_dict()
+        print(f"seed {seed}: plan information gain {diagnostics['info_gain']:+.4f} nats/step", flush=True)
 
     # 2. each baseline until its own training CPU time reaches the budget (times --extend)
     marks = [budget * (i + 1) / args.points for i in range(int(np.ceil(args.points * args.extend)))]
@@ -162,7 +183,13 @@ def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, targe
                   f"{todo[0]:.0f}; recording the final weights as that point", flush=True)
             policy = result.policy(target) if module == "dt" else result.policy()
             record(label, len(marks) - len(todo) + 1, cap, cpu, evaluate(policy, make_env, **eval_kw))
-    return rows
+    return rows, diagnostics
+
+
+def _write_atomic(path: Path, obj) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
 
 
 def bootstrap(x, n=10_000, seed=0):
@@ -197,6 +224,7 @@ def summarize(out: Path) -> str:
              f"Command: `{info['command']}`", "",
              "| method | score [95 % CI] | success | steps at the budget | training CPU s |",
              "| --- | --- | --- | --- | --- |"]
+    steer = at_budget.pop(STEER, {})
     for method, by_seed in at_budget.items():
         s = [by_seed[k]["score"] for k in seeds if k in by_seed]
         succ = [by_seed[k]["success"] for k in seeds if k in by_seed and by_seed[k]["success"] is not None]
@@ -215,11 +243,34 @@ def summarize(out: Path) -> str:
             d = [at_budget[lpt][k]["score"] - by_seed[k]["score"] for k in common]
             lines.append(f"| {lpt} − {method} | {np.mean(d):+.1f} {_interval(d, '+.1f')} | "
                          f"{sum(x > 0 for x in d)} of {len(d)} |")
+    lines += _plan_lines(out, seeds, at_budget.get("LPT", {}), steer)
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
     which = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}-{seeds[-1]}"
     _plot(per_seed, out / "curves.png", f"{info['dataset']}: score against training CPU time ({which})")
     return text
+
+
+def _plan_lines(out: Path, seeds, lpt: dict, steer: dict) -> list[str]:
+    """Plan used (the held-out information gain) and plan steers (LPT at y minus LPT at y = 0 on the same
+    episode starts, seed by seed), for the seeds that have them."""
+    lines = []
+    gains = {k: json.loads(f.read_text())["info_gain"] for k in seeds
+             if (f := out / f"seed{k}" / "diagnostics.json").is_file()}
+    if gains:
+        g = list(gains.values())
+        lines += ["", f"Plan used: information gain {np.mean(g):+.3f} {_interval(g, '+.3f')} nats/step on the "
+                  f"held-out trajectories ({len(g)} seeds; > 0.01: the generator uses its plan)."]
+    common = [k for k in seeds if k in steer and k in lpt]
+    if common:
+        succ = [100 * (lpt[k]["success"] - steer[k]["success"]) for k in common
+                if lpt[k]["success"] is not None and steer[k]["success"] is not None]
+        score = [lpt[k]["score"] - steer[k]["score"] for k in common]
+        lines += ["", "Plan steers (LPT planned for the target minus LPT planned for y = 0, same episode starts, "
+                  "seed by seed): score " f"{np.mean(score):+.1f} {_interval(score, '+.1f')}"
+                  + (f", success {np.mean(succ):+.1f} points {_interval(succ, '+.1f')}" if succ else "")
+                  + f" ({sum(x > 0 for x in score)} of {len(score)} seeds above 0 in score)."]
+    return lines
 
 
 def _plot(per_seed: dict, path: Path, title: str) -> None:
@@ -229,6 +280,8 @@ def _plot(per_seed: dict, path: Path, title: str) -> None:
     curves = {}
     for rows in per_seed.values():
         for r in rows:
+            if r["method"] == STEER:
+                continue
             curves.setdefault(r["method"], {}).setdefault(r["point"], []).append((r["cpu_s"], r["score"]))
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for method, points in curves.items():
@@ -272,14 +325,16 @@ def main(argv=None) -> None:
     from torchrl_lpt.planning import resolve_target
 
     ex_argv = ["--dataset", args.dataset, "--dataset-steps", str(args.dataset_steps), "--steps", str(args.steps),
-               "--no-plots", *sum((["--baseline", b] for b in args.baseline), []), *args.overrides]
+               "--no-plots", *sum((["--baseline", b] for b in args.baseline), []),
+               "--out", args.out, "--resume",  # its run-folder check: this study continues the seeds it has not done
+               *args.overrides]
     ex_args = ex.parse_args(ex_argv)  # the example's checks and config, as its own run would make them
     ex.check_inputs(ex_args)
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     dataset, dataset_id = ex.load_dataset(ex_args)
-    dataset, _ = dataset.split(ex_args.heldout_fraction, seed=0)  # the example's training part
+    dataset, heldout = dataset.split(ex_args.heldout_fraction, seed=0)  # the example's training part
     env_spec = dataset.metadata.get("eval_env_spec") or dataset.metadata.get("env_spec")
     cfg, baseline_cfgs = ex.make_config(ex_args, dataset_id, env_spec)
     cfg = replace(cfg, train_steps=args.steps)  # TrainingRun's schedule runs over --steps, as the example's
@@ -295,11 +350,12 @@ def main(argv=None) -> None:
         if path.exists():
             print(f"seed {seed}: done ({path}), skipped")
             continue
-        rows = run_seed(seed, args, ex, dataset, dataset_id, cfg, baseline_cfgs, target, make_env)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(rows, indent=1))
-        tmp.replace(path)
+        rows, diagnostics = run_seed(seed, args, ex, dataset, dataset_id, cfg, baseline_cfgs, target, make_env,
+                                     heldout=heldout, seed_dir=path.parent)
+        if diagnostics is not None:
+            _write_atomic(path.parent / "diagnostics.json", diagnostics)
+        _write_atomic(path, rows)  # last: its presence marks the seed done
         torch.set_num_threads(1)  # a batched env's close raises it (TorchRL 0.15); evaluate restores it too
     print(summarize(out))
 

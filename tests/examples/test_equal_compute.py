@@ -50,12 +50,21 @@ def test_the_summary_reads_each_method_at_the_budget_and_pairs_by_seed(tmp_path)
                                                    "target": 1.0, "command": "python experiments/equal_compute.py"}))
     lpt = {0: 30.0, 1: 34.0, 2: 38.0}
     dt = {0: 20.0, 1: 36.0, 2: 22.0}
+    low = {0: 25.0, 1: 36.0, 2: 30.0}  # LPT planned for y = 0 on the same starts
+    gain = {0: 0.02, 1: 0.04}  # seed 2 has no diagnostics
     for seed in lpt:
-        rows = _rows({"LPT-EI": [0.0, lpt[seed]], "DT-final": [5.0, dt[seed], 99.0]})  # a 3rd point: past the budget
+        rows = _rows({"LPT-EI": [0.0, lpt[seed]], "DT-final": [5.0, dt[seed], 99.0],  # a 3rd point: past the budget
+                      "LPT": [None, lpt[seed] - 1], ec.STEER: [None, low[seed]]})
         (tmp_path / f"seed{seed}").mkdir()
-        (tmp_path / f"seed{seed}" / "curves.json").write_text(json.dumps(rows))
+        (tmp_path / f"seed{seed}" / "curves.json").write_text(json.dumps([r for r in rows if r["score"] is not None]))
+        if seed in gain:
+            (tmp_path / f"seed{seed}" / "diagnostics.json").write_text(json.dumps({"info_gain": gain[seed]}))
     text = ec.summarize(tmp_path)
     assert f"| LPT-EI | {np.mean(list(lpt.values())):.1f} [" in text
+    assert ec.STEER not in text.split("Plan steers")[0]  # a diagnostic, not a method of the table
+    assert "information gain +0.030 [" in text and "(2 seeds;" in text
+    steers = np.mean([lpt[s] - 1 - low[s] for s in lpt])
+    assert f"seed by seed): score {steers:+.1f} [" in text and "(2 of 3 seeds above 0 in score)" in text
     assert f"| DT-final | {np.mean(list(dt.values())):.1f} [" in text  # read at point 2, not 3
     diff = np.mean([lpt[s] - dt[s] for s in lpt])
     assert f"| LPT-EI − DT-final | {diff:+.1f} [" in text and "| 2 of 3 |" in text
@@ -90,8 +99,12 @@ def test_a_tiny_run_end_to_end(tmp_path, monkeypatch):
              "--eval-episodes", "1", "--n-envs", "1", "--baseline", "bc", "--out", str(out)])
     rows = json.loads((out / "seed0" / "curves.json").read_text())
     by = {r["method"]: r for r in rows}
-    assert set(by) == {"LPT-EI", "LPT", "BC"}
+    assert set(by) == {"LPT-EI", "LPT", ec.STEER, "BC"}
     assert by["BC"]["cpu_s"] >= by["LPT-EI"]["cpu_s"] and by["BC"]["step"] > 3  # BC's steps are cheaper
+    assert by[ec.STEER]["cpu_s"] == by["LPT"]["cpu_s"]  # measured outside the clock, at LPT's budget
+    assert "info_gain" in json.loads((out / "seed0" / "diagnostics.json").read_text())
+    assert (out / "seed0" / "checkpoint.pt").is_file()
+    assert "Plan used: information gain" in (out / "summary.md").read_text()
     assert torch.get_num_threads() == 1
 
 
@@ -103,7 +116,8 @@ def test_a_baseline_stopped_by_its_step_cap_still_has_its_budget_point(tmp_path,
     ec = load_example("equal_compute", "experiments")
     out = tmp_path / "run"
     ec.main(["--dataset", "maze2d-umaze", "--dataset-steps", "2000", "--steps", "3", "--points", "1",
-             "--eval-episodes", "1", "--n-envs", "1", "--baseline", "bc", "--max-steps", "2", "--out", str(out)])
+             "--eval-episodes", "1", "--n-envs", "1", "--baseline", "bc", "--max-steps", "2", "--no-diagnose",
+             "--out", str(out)])
     rows = json.loads((out / "seed0" / "curves.json").read_text())
     bc = [r for r in rows if r["method"] == "BC"]
     lpt = next(r for r in rows if r["method"] == "LPT-EI")
