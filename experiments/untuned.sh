@@ -2,7 +2,13 @@
 # The recommended LPT on data no one tuned on, at equal compute (issue #27, items 4-5).
 #
 #   bash experiments/untuned.sh [OUT] [STEPS] [DATASET ...]
-#   (defaults: runs/untuned, 1000, the four datasets below)
+#   (defaults: runs/untuned, 1000, the four datasets below; environment: SEEDS="0 1 2 3 4", EXTEND=3,
+#   BASELINES="dt dt-rtg bc")
+#   The run of docs/results.md ("Data no one tuned on"), two jobs on 2 cores, the data made first (two jobs
+#   must not generate the same dataset at once):
+#   python -m torchrl_lpt.data generate maze2d-medium-stitch --steps 200000
+#   SEEDS="0 1 2" EXTEND=1.25 BASELINES=dt bash experiments/untuned.sh runs/untuned 400 maze2d-medium-stitch &
+#   SEEDS="3 4"   EXTEND=1.25 BASELINES=dt bash experiments/untuned.sh runs/untuned 400 maze2d-medium-stitch &
 #
 # No flag beyond the dataset and the budget: the presets' defaults (docs/results.md, "The recommended
 # defaults"), the small CPU profile, the paper's planner. Per dataset: the data (D4RL's recipe, our
@@ -11,10 +17,10 @@
 # along LPT's budget and beyond. On the locomotion data the reward-based baselines (CQL on dense and delayed
 # rewards) run at equal gradient steps through the example (equal_compute.py does not train them).
 #
-# Budget, from the CPU seconds per LPT step measured here (1 thread, alone on the machine): ~1.0 s on
-# maze2d-umaze-stitch and maze2d-medium (horizons 300 / 600), ~1.0-1.5 s on hopper medium-replay; a seed
-# then takes LPT's budget B ~ STEPS s, the three baselines 3 x 3B and the evaluations ~0.5B: ~10.5 B, i.e.
-# ~3 h of CPU per seed at STEPS=1000 and ~60 h for 5 seeds x 4 datasets on one core (maze2d-large, horizon
+# Budget, from the CPU seconds per LPT step measured here (1 thread): ~1.0 s on maze2d-umaze-stitch alone on
+# the machine, 2.4 s on maze2d-medium-stitch (3 layers, 64-step context; two jobs on the 2 cores), ~1.0-1.5 s
+# on hopper medium-replay. A seed takes LPT's budget B (STEPS x that), the three baselines 3 x 3B and the
+# evaluations and plan diagnostics ~0.5B: ~10.5 B, i.e. ~3 h of CPU per seed at STEPS=1000 and 1 s per step and ~60 h for 5 seeds x 4 datasets on one core (maze2d-large, horizon
 # 800 and 4 layers, more). Run one job per core (give each a disjoint --seeds list and the same OUT); a
 # stopped job continues with the seeds it has not finished (--resume semantics of equal_compute.py).
 set -euo pipefail
@@ -23,14 +29,17 @@ STEPS=${2:-1000}
 shift $(( $# > 2 ? 2 : $# ))
 DATASETS=("${@:-maze2d-medium-stitch maze2d-large walker2d-medium-replay halfcheetah-medium-replay}")
 SEEDS=${SEEDS:-"0 1 2 3 4"}
+EXTEND=${EXTEND:-3}                  # baselines' CPU time, in units of LPT's
+BASELINES=${BASELINES:-"dt dt-rtg bc"}
+BASELINE_FLAGS=$(for b in $BASELINES; do printf -- "--baseline %s " "$b"; done)
 for name in ${DATASETS[@]}; do
     case "$name" in
         maze2d-*) python -m torchrl_lpt.data generate "$name" --steps 200000; EPISODES=20; ENVS=10 ;;
         *) python -m torchrl_lpt.data generate "$name"; EPISODES=10; ENVS=5 ;;
     esac
     python experiments/equal_compute.py --dataset "torchrl_lpt/$name-v0" --steps "$STEPS" --points 4 \
-        --extend 3 --seeds $SEEDS --eval-episodes "$EPISODES" --n-envs "$ENVS" --out "$OUT/$name" \
-        --baseline dt --baseline dt-rtg --baseline bc
+        --extend "$EXTEND" --seeds $SEEDS --eval-episodes "$EPISODES" --n-envs "$ENVS" --out "$OUT/$name" \
+        $BASELINE_FLAGS
     case "$name" in
         maze2d-*) ;;
         *) python examples/lpt_d4rl.py --dataset "torchrl_lpt/$name-v0" --steps 0 --seeds $SEEDS \
