@@ -246,7 +246,9 @@ def summarize(out: Path) -> str:
     lines += _plan_lines(out, seeds, at_budget.get("LPT", {}), steer)
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
-    which = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}-{seeds[-1]}"
+    contiguous = seeds == list(range(seeds[0], seeds[-1] + 1))
+    which = (f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}-{seeds[-1]}" if contiguous
+             else "seeds " + ", ".join(map(str, seeds)))
     _plot(per_seed, out / "curves.png", f"{info['dataset']}: score against training CPU time ({which})")
     return text
 
