@@ -15,11 +15,15 @@ a loaded one. Per seed:
    ``--extend`` times that budget (default 1: equal compute), evaluated at the same CPU-time fractions of
    it; ``dt.``/``bc.`` overrides as the example's (their ``train_steps`` gives way to the steps that fit
    in the budget, measured by a 25-step probe, and ``--max-steps``).
+   Between the two, outside every clock (``--no-diagnose`` skips it): LPT's checkpoint
+   (``OUT/seed{N}/checkpoint.pt``), its plan diagnostics on the held-out trajectories
+   (``OUT/seed{N}/diagnostics.json``, ``torchrl_lpt.diagnostics``) and *plan steers*: LPT's last point
+   replayed on the same episode starts with plans for y = 0 (rows of method ``LPT y=0``).
 3. ``OUT/seed{N}/curves.json`` holds the rows ``{method, point, step, cpu_s, score, success}``; a seed
    whose file exists is skipped (run it again to continue), so a stopped job loses one seed at most.
 
 Then ``OUT/summary.md`` (the score at equal compute, mean and 95 % bootstrap interval, paired LPT-EI minus
-each baseline, seed by seed) and ``OUT/curves.png`` (score against training CPU seconds, mean over seeds).
+each baseline, seed by seed; the plan's information gain and plan steers) and ``OUT/curves.png`` (score against training CPU seconds, mean over seeds).
 
     python -m torchrl_lpt.data generate maze2d-umaze-stitch --steps 100000
     python experiments/equal_compute.py --dataset torchrl_lpt/maze2d-umaze-stitch-v0 --steps 1000 \\
