@@ -11,14 +11,14 @@ a loaded one. Per seed:
 1. LPT trains ``--steps`` steps with the example's config (preset, profile, ``key=value`` overrides:
    ``examples/lpt_d4rl.py`` builds it); it is evaluated at ``--points`` evenly spaced steps (LPT-EI, and
    LPT at the end), each point recording the training CPU seconds so far. LPT's last point sets the budget.
+   Then, outside every clock (``--no-diagnose`` skips it): LPT's checkpoint
+   (``OUT/seed{N}/checkpoint.pt``), its plan diagnostics on the held-out trajectories
+   (``OUT/seed{N}/diagnostics.json``, ``torchrl_lpt.diagnostics``) and *plan steers*: LPT's last point
+   replayed on the same episode starts with plans for y = 0 (rows of method ``LPT y=0``).
 2. Each baseline (``--baseline``, as the example's) trains until its own training CPU time reaches
    ``--extend`` times that budget (default 1: equal compute), evaluated at the same CPU-time fractions of
    it; ``dt.``/``bc.`` overrides as the example's (their ``train_steps`` gives way to the steps that fit
    in the budget, measured by a 25-step probe, and ``--max-steps``).
-   Between the two, outside every clock (``--no-diagnose`` skips it): LPT's checkpoint
-   (``OUT/seed{N}/checkpoint.pt``), its plan diagnostics on the held-out trajectories
-   (``OUT/seed{N}/diagnostics.json``, ``torchrl_lpt.diagnostics``) and *plan steers*: LPT's last point
-   replayed on the same episode starts with plans for y = 0 (rows of method ``LPT y=0``).
 3. ``OUT/seed{N}/curves.json`` holds the rows ``{method, point, step, cpu_s, score, success}``; a seed
    whose file exists is skipped (run it again to continue), so a stopped job loses one seed at most.
 
