@@ -99,7 +99,7 @@ def make_lpt_modules(spec: dict, cfg: LPTConfig, **generator_kwargs):
 FAR_RETURN_SCALE = 10.0
 
 
-def warn_far_return_scale(scale: float, spec: dict, sigma: float = 1.0) -> None:
+def warn_far_return_scale(scale: float, spec: dict, *, sigma: float) -> None:
     """Warn when the return head's standard deviation in return units, ``sigma * scale`` (``return_sigma``
     times ``return_scale``), is over :data:`FAR_RETURN_SCALE` times the training returns' standard deviation
     (``spec["return_std"]``, data units), or under a :data:`FAR_RETURN_SCALE`-th of it. A preset's official
