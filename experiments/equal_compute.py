@@ -1,4 +1,4 @@
-"""Equal compute: LPT against DT-final, DT-RTG and BC given the same training CPU time, with learning curves.
+"""Equal compute: LPT against DT-final, DT-RTG, BC, CQL and IQL given the same training CPU time, with learning curves.
 
 A DT step costs about a tenth of an LPT step, so a comparison at equal gradient steps gives DT a tenth of
 LPT's compute. Here every method gets the same training budget, measured as CPU seconds of its own
@@ -17,10 +17,15 @@ a loaded one. Per seed:
    replayed on the same episode starts with plans for y = 0 (rows of method ``LPT y=0``).
 2. Each baseline (``--baseline``, as the example's) trains until its own training CPU time reaches
    ``--extend`` times that budget (default 1: equal compute), evaluated at the same CPU-time fractions of
-   it; ``dt.``/``bc.`` overrides as the example's (their ``train_steps`` gives way to the steps that fit
-   in the budget, measured by a 25-step probe, and ``--max-steps``).
+   it; ``dt.``/``bc.``/``cql.``/``iql.`` overrides as the example's (their ``train_steps`` gives way to
+   the steps that fit in the budget, measured by a 25-step probe, and ``--max-steps``). DT-RTG, CQL and
+   IQL learn from the dense rewards, the delayed ones or both (``--rewards``, as the example's).
 3. ``OUT/seed{N}/curves.json`` holds the rows ``{method, point, step, cpu_s, score, success}``; a seed
-   whose file exists is skipped (run it again to continue), so a stopped job loses one seed at most.
+   whose file has every asked method is skipped (run it again to continue), so a stopped job loses one
+   seed at most. A seed whose file lacks an asked baseline gets that baseline only, trained to the
+   budget its LPT rows recorded (LPT is not trained again): a later job adds baselines to a finished
+   study. Every job in one ``OUT`` must run the same study (dataset, budget, points, evaluation,
+   overrides: ``OUT/run.json``); one with other settings is refused before any work.
 
 Then ``OUT/summary.md`` (the score at equal compute, mean and 95 % bootstrap interval, paired LPT-EI minus
 each baseline, seed by seed; the plan's information gain and plan steers) and ``OUT/curves.png`` (score against training CPU seconds, mean over seeds).
@@ -43,7 +48,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
-METHODS = {"dt": "DT-final", "dt-rtg": "DT-RTG", "bc": "BC"}
+METHODS = {"dt": "DT-final", "dt-rtg": "DT-RTG", "bc": "BC", "cql": "CQL", "iql": "IQL"}
 STEER = "LPT y=0"  # LPT's last point replayed with plans for y = 0 (plan steers); not a method of the table
 
 
@@ -59,6 +64,9 @@ def parse_args(argv=None):
                    "time (> 1 shows where they plateau; the table is read at 1)")
     p.add_argument("--max-steps", type=int, default=1_000_000, help="a baseline's step cap")
     p.add_argument("--baseline", action="append", choices=sorted(METHODS), default=[])
+    p.add_argument("--rewards", choices=("dense", "delayed", "both"), default="dense",
+                   help="as examples/lpt_d4rl.py --rewards: the step rewards of dt-rtg, cql and iql (both: two rows "
+                        "each, 'NAME (delayed)' the second)")
     p.add_argument("--target-return", default="data_max")
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--n-envs", type=int, default=10)
@@ -68,7 +76,8 @@ def parse_args(argv=None):
                         "(OUT/seed{N}/checkpoint.pt), the plan diagnostics on the held-out trajectories and "
                         "'plan steers' (LPT on the same episode starts planned for y = 0)")
     p.add_argument("--summarize", metavar="OUT", default=None, help="only write OUT's table and figure")
-    p.add_argument("overrides", nargs="*", help="key=value (LPTConfig), dt.key=value, bc.key=value")
+    p.add_argument("overrides", nargs="*", help="key=value (LPTConfig), dt.key=value, bc.key=value, cql.key=value, "
+                                                "iql.key=value")
     args = p.parse_args(argv)
     for flag, low in (("steps", 1), ("points", 1), ("eval_episodes", 1), ("n_envs", 1), ("max_steps", 1)):
         if getattr(args, flag) < low:
@@ -95,8 +104,12 @@ class CpuClock:
 
 
 def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, target, make_env, heldout=None,
-             seed_dir: Path | None = None) -> tuple[list[dict], dict | None]:
-    """The rows of one seed and, with ``args.diagnose``, LPT's plan diagnostics (``PlanDiagnostics.to_dict``)."""
+             seed_dir: Path | None = None, done_rows: list[dict] | None = None) -> tuple[list[dict], dict | None]:
+    """The rows of one seed and, with ``args.diagnose``, LPT's plan diagnostics (``PlanDiagnostics.to_dict``).
+
+    ``done_rows``: the rows of a seed run before (its ``curves.json``). They are kept, LPT is not trained
+    again, and only the asked baselines they lack are trained, to the budget their LPT rows recorded
+    (diagnostics ``None``)."""
     import torch
 
     from torchrl_lpt.diagnostics import diagnose_run
@@ -108,13 +121,16 @@ def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, targe
     # the example's evaluation: a SerialEnv of --n-envs (its default; ParallelEnv workers would compete for the cores)
     eval_kw = dict(episodes=args.eval_episodes, n_envs=args.n_envs, ref_scores=dataset.ref_scores,
                    max_steps=cfg.max_episode_steps or 1000, seed=seed, parallel=False)
-    rows = []
+    rows = list(done_rows or [])
 
     def record(method, point, step, cpu, res):
         rows.append({"method": method, "point": point, "step": step, "cpu_s": cpu, "score": float(res.score),
                      "success": None if res.success is None else float(res.success.mean())})
         print(f"seed {seed} {method} point {point}: step {step}, {cpu:.0f} CPU s, score {res.score:.1f}", flush=True)
 
+    if done_rows is not None:
+        return _train_baselines(seed, args, ex, dataset, baseline_cfgs, target, make_env, eval_kw, rows, record,
+                                lpt_budget(rows, args.points)), None
     # 1. LPT, Algorithm 1 as the example runs it; evaluated at evenly spaced steps
     at = {round(args.steps * (i + 1) / args.points): i + 1 for i in range(args.points)}
     ckpt = seed_dir / "checkpoint.pt" if args.diagnose and seed_dir is not None else None
@@ -152,9 +168,28 @@ def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, targe
         diagnostics = found[0].to_dict()
         print(f"seed {seed}: plan information gain {diagnostics['info_gain']:+.4f} nats/step", flush=True)
 
-    # 2. each baseline until its own training CPU time reaches the budget (times --extend)
+    return _train_baselines(seed, args, ex, dataset, baseline_cfgs, target, make_env, eval_kw, rows, record,
+                            budget), diagnostics
+
+
+def lpt_budget(rows: list[dict], points: int) -> float:
+    """The training CPU seconds of LPT's last point in a seed's rows (the budget every baseline gets)."""
+    cpu = [r["cpu_s"] for r in rows if r["method"] in ("LPT", "LPT-EI") and r["point"] == points]
+    if not cpu:
+        raise SystemExit(f"these rows have no LPT row at point {points} (the budget): {sorted({r['method'] for r in rows})}")
+    return max(cpu)
+
+
+def _train_baselines(seed, args, ex, dataset, baseline_cfgs, target, make_env, eval_kw, rows, record,
+                     budget: float) -> list[dict]:
+    """2. Each asked baseline the rows lack, until its own training CPU time reaches the budget (times --extend)."""
+    from torchrl_lpt.eval import evaluate
+
+    have = {r["method"] for r in rows}
     marks = [budget * (i + 1) / args.points for i in range(int(np.ceil(args.points * args.extend)))]
-    for name, bcfg, label, data in ex.baseline_runs(baseline_cfgs, dataset, "dense"):
+    for name, bcfg, label, data in ex.baseline_runs(baseline_cfgs, dataset, args.rewards):
+        if label in have:  # trained by an earlier job of this seed
+            continue
         module = ex.BASELINES[name][1]
         train_fn = getattr(__import__(f"torchrl_lpt.baselines.{module}", fromlist=["_"]), f"train_{module}")
         todo, clock = list(marks), None
@@ -187,7 +222,7 @@ def run_seed(seed: int, args, ex, dataset, dataset_id, cfg, baseline_cfgs, targe
                   f"{todo[0]:.0f}; recording the final weights as that point", flush=True)
             policy = result.policy(target) if module == "dt" else result.policy()
             record(label, len(marks) - len(todo) + 1, cap, cpu, evaluate(policy, make_env, **eval_kw))
-    return rows, diagnostics
+    return rows
 
 
 def _write_atomic(path: Path, obj) -> None:
@@ -225,7 +260,7 @@ def summarize(out: Path) -> str:
     lines = [f"# Equal compute: {info['dataset']}, seeds {', '.join(map(str, seeds))}", "",
              f"Every method trained for LPT's training CPU time ({info['steps']} LPT steps; one torch thread, "
              f"evaluation excluded); {info['eval_episodes']} episodes per evaluation, target y = {info['target']:g}.",
-             f"Command: `{info['command']}`", "",
+             *[f"Command: `{c}`" for c in info.get("commands", [info.get("command")])], "",
              "| method | score [95 % CI] | success | steps at the budget | training CPU s |",
              "| --- | --- | --- | --- | --- |"]
     steer = at_budget.pop(STEER, {})
@@ -304,6 +339,26 @@ def _plot(per_seed: dict, path: Path, title: str) -> None:
     _save(fig, path)
 
 
+# what makes two jobs in one OUT the same study (their seeds compare; --seeds, --baseline and --extend may differ)
+STUDY_KEYS = ("dataset", "dataset_steps", "steps", "points", "eval_episodes", "n_envs", "target_return", "overrides")
+
+
+def check_same_study(out: Path, args) -> dict:
+    """``OUT/run.json`` of an earlier job (``{}`` if none); exits naming the settings that differ from this
+    job's, before any work: rows of other settings would be averaged together."""
+    f = out / "run.json"
+    if not f.is_file():
+        return {}
+    previous = json.loads(f.read_text())
+    study = previous.get("study", {})  # runs before 2026-12-25 did not record it
+    differ = [f"--{k.replace('_', '-')} {study[k]!r} there, {getattr(args, k)!r} here"
+              for k in STUDY_KEYS if k in study and study[k] != getattr(args, k)]
+    if differ:
+        raise SystemExit(f"{out} holds a study with other settings ({'; '.join(differ)}): its seeds would not "
+                         "compare with this job's; give this one another --out")
+    return previous
+
+
 def warn_if_loaded(limit: float = 1.0) -> float:
     """Warn (stderr) when the machine is already busy: CPU seconds per step rise under contention (module
     docstring), so equal CPU budgets are only equal compute on an otherwise idle machine. Returns the load."""
@@ -331,13 +386,14 @@ def main(argv=None) -> None:
     from torchrl_lpt.planning import resolve_target
 
     ex_argv = ["--dataset", args.dataset, "--dataset-steps", str(args.dataset_steps), "--steps", str(args.steps),
-               "--no-plots", *sum((["--baseline", b] for b in args.baseline), []),
+               "--no-plots", *sum((["--baseline", b] for b in args.baseline), []), "--rewards", args.rewards,
                "--out", args.out, "--resume",  # its run-folder check: this study continues the seeds it has not done
                *args.overrides]
     ex_args = ex.parse_args(ex_argv)  # the example's checks and config, as its own run would make them
     ex.check_inputs(ex_args)
-    torch.set_num_threads(1)
     out = Path(args.out)
+    previous = check_same_study(out, args)
+    torch.set_num_threads(1)
     out.mkdir(parents=True, exist_ok=True)
     dataset, dataset_id = ex.load_dataset(ex_args)
     dataset, heldout = dataset.split(ex_args.heldout_fraction, seed=0)  # the example's training part
@@ -347,18 +403,26 @@ def main(argv=None) -> None:
     target = resolve_target(args.target_return, cfg, {"return_max": float(dataset.returns.max())}, dataset.ref_scores)
     check_plan_target(target, dataset.return_loc, return_scale(dataset_spec(dataset), cfg))
     make_env, _ = ex.env_factory(dataset, dataset_id, ex_args.root)
+    command = " ".join(["python experiments/equal_compute.py", *(argv if argv is not None else sys.argv[1:])])
+    commands = previous.get("commands", [previous["command"]] if "command" in previous else [])
     info = {"dataset": dataset_id, "steps": args.steps, "points": args.points, "eval_episodes": args.eval_episodes,
-            "target": target, "config": cfg.to_dict(), "command": " ".join(["python experiments/equal_compute.py",
-                                                                            *(argv if argv is not None else sys.argv[1:])])}
-    (out / "run.json").write_text(json.dumps(info, indent=1))
+            "target": target, "config": cfg.to_dict(), "study": {k: getattr(args, k) for k in STUDY_KEYS},
+            "commands": commands + [command] * (command not in commands)}
+    _write_atomic(out / "run.json", info)
+    labels = [label for _, _, label, _ in ex.baseline_runs(baseline_cfgs, None, args.rewards)]
     for seed in args.seeds:
         path = out / f"seed{seed}" / "curves.json"
-        if path.exists():
-            print(f"seed {seed}: done ({path}), skipped")
-            continue
+        done_rows = json.loads(path.read_text()) if path.exists() else None
+        if done_rows is not None:
+            missing = [m for m in labels if m not in {r["method"] for r in done_rows}]
+            if not missing:
+                print(f"seed {seed}: done ({path}), skipped")
+                continue
+            print(f"seed {seed}: done ({path}) but without {', '.join(missing)}: training those to its LPT budget",
+                  flush=True)
         path.parent.mkdir(parents=True, exist_ok=True)
         rows, diagnostics = run_seed(seed, args, ex, dataset, dataset_id, cfg, baseline_cfgs, target, make_env,
-                                     heldout=heldout, seed_dir=path.parent)
+                                     heldout=heldout, seed_dir=path.parent, done_rows=done_rows)
         if diagnostics is not None:
             _write_atomic(path.parent / "diagnostics.json", diagnostics)
         _write_atomic(path, rows)  # last: its presence marks the seed done

@@ -3,7 +3,8 @@
 #
 #   bash experiments/untuned.sh [OUT] [STEPS] [DATASET ...]
 #   (defaults: runs/untuned, 1000, the four datasets below; environment: SEEDS="0 1 2 3 4", EXTEND=3,
-#   BASELINES="dt dt-rtg bc")
+#   BASELINES: "dt dt-rtg bc" on the mazes, "dt dt-rtg bc cql iql" on locomotion, where the reward-based
+#   ones (dt-rtg, cql, iql) learn from dense and delayed rewards, REWARDS=both)
 #   The run of docs/results.md ("Data no one tuned on"), two jobs on 2 cores, the data made first (two jobs
 #   must not generate the same dataset at once):
 #   python -m torchrl_lpt.data generate maze2d-medium-stitch --steps 200000
@@ -12,10 +13,10 @@
 #
 # No flag beyond the dataset and the budget: the presets' defaults (docs/results.md, "The recommended
 # defaults"), the small CPU profile, the paper's planner. Per dataset: the data (D4RL's recipe, our
-# generators), then experiments/equal_compute.py with LPT and DT-final, DT-RTG and BC, each baseline trained
-# for 3x LPT's training CPU time (--extend 3: the curves show where they plateau), evaluated at 4 points
-# along LPT's budget and beyond. On the locomotion data the reward-based baselines (CQL on dense and delayed
-# rewards) run at equal gradient steps through the example (equal_compute.py does not train them).
+# generators), then experiments/equal_compute.py with LPT and the baselines, each baseline trained for 3x
+# LPT's training CPU time (--extend 3: the curves show where they plateau), evaluated at 4 points along
+# LPT's budget and beyond. A job run again with more BASELINES adds them to the finished seeds, at the
+# budget their LPT rows recorded (LPT is not trained again).
 #
 # Budget, from the CPU seconds per LPT step measured here (1 thread): ~1.0 s on maze2d-umaze-stitch alone on
 # the machine, 2.4 s on maze2d-medium-stitch (3 layers, 64-step context; two jobs on the 2 cores), ~1.0-1.5 s
@@ -30,20 +31,16 @@ shift $(( $# > 2 ? 2 : $# ))
 DATASETS=("${@:-maze2d-medium-stitch maze2d-large walker2d-medium-replay halfcheetah-medium-replay}")
 SEEDS=${SEEDS:-"0 1 2 3 4"}
 EXTEND=${EXTEND:-3}                  # baselines' CPU time, in units of LPT's
-BASELINES=${BASELINES:-"dt dt-rtg bc"}
-BASELINE_FLAGS=$(for b in $BASELINES; do printf -- "--baseline %s " "$b"; done)
 for name in ${DATASETS[@]}; do
     case "$name" in
-        maze2d-*) python -m torchrl_lpt.data generate "$name" --steps 200000; EPISODES=20; ENVS=10 ;;
-        *) python -m torchrl_lpt.data generate "$name"; EPISODES=10; ENVS=5 ;;
+        maze2d-*) python -m torchrl_lpt.data generate "$name" --steps 200000; EPISODES=20; ENVS=10
+                  ASKED=${BASELINES:-"dt dt-rtg bc"}; RW=${REWARDS:-dense} ;;
+        *) python -m torchrl_lpt.data generate "$name"; EPISODES=10; ENVS=5
+           ASKED=${BASELINES:-"dt dt-rtg bc cql iql"}; RW=${REWARDS:-both} ;;
     esac
+    # --rewards matters only with a reward-based baseline (the example refuses it otherwise)
+    case " $ASKED " in *" dt-rtg "*|*" cql "*|*" iql "*) ;; *) RW=dense ;; esac
     python experiments/equal_compute.py --dataset "torchrl_lpt/$name-v0" --steps "$STEPS" --points 4 \
         --extend "$EXTEND" --seeds $SEEDS --eval-episodes "$EPISODES" --n-envs "$ENVS" --out "$OUT/$name" \
-        $BASELINE_FLAGS
-    case "$name" in
-        maze2d-*) ;;
-        *) python examples/lpt_d4rl.py --dataset "torchrl_lpt/$name-v0" --steps 0 --seeds $SEEDS \
-               --eval-episodes "$EPISODES" --n-envs "$ENVS" --baseline cql --rewards both --threads 1 \
-               --out "$OUT/$name/cql" --resume --no-plots cql.train_steps=$((STEPS * 5)) ;;
-    esac
+        $(for b in $ASKED; do printf -- "--baseline %s " "$b"; done) --rewards "$RW"
 done

@@ -139,13 +139,14 @@ class OfflineRLResult:
 
 def fit(name: str, loss_module, param_groups: list[dict], transitions: TensorDict, cfg, *,
         total_loss: Callable[[TensorDict, int], torch.Tensor], steps: int | None, seed: int, logger, log_every: int,
-        progress: bool) -> list:
+        progress: bool, callback: Callable[[int], bool] | None = None) -> list:
     """CQL's and IQL's loop (:func:`~torchrl_lpt.baselines._common.run_steps`): uniform batches of transitions,
     one Adam step on ``total_loss``, then a Polyak update of the target networks.
 
     ``total_loss(loss_td, step)`` sums the loss module's terms for that step;
     every ``loss_*`` term (and ``alpha``, where present) is logged, averaged over
-    ``log_every`` steps. Returns the history.
+    ``log_every`` steps; ``callback(steps_done)`` runs after every step and stops the loop by
+    returning True. Returns the history.
     """
     from torchrl.objectives import SoftUpdate
 
@@ -162,4 +163,4 @@ def fit(name: str, loss_module, param_groups: list[dict], transitions: TensorDic
 
     return run_steps(name, total, step_loss, optimizer, loss_module, after_step=updater.step,
                      postfix={"q": "train/loss_qvalue", "actor": "train/loss_actor"}, fmt=".3g", logger=logger,
-                     log_every=log_every, progress=progress)
+                     log_every=log_every, progress=progress, callback=callback)

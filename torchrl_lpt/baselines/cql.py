@@ -88,13 +88,16 @@ def cql_config(base: dict | None = None, overrides=()) -> CQLConfig:
 
 
 def train_cql(dataset, cfg: CQLConfig | None = None, *, steps: int | None = None, seed: int = 0, logger=None,
-              log_every: int = 100, progress: bool = True) -> OfflineRLResult:
+              log_every: int = 100, progress: bool = True, callback=None) -> OfflineRLResult:
     """Train CQL on a :class:`~torchrl_lpt.data.TrajectoryDataset`'s transitions.
 
     One Adam step per batch on ``loss_actor`` (``loss_actor_bc`` for the first
     ``bc_steps``) + ``loss_qvalue`` + ``loss_cql`` + ``loss_alpha`` (+
     ``loss_alpha_prime``), with per-network learning rates, then a Polyak update
     of the target Q networks.
+
+    ``callback(steps_done, result)``: as :func:`~torchrl_lpt.baselines.dt.train_dt`'s (after every
+    step, with the result whose policy acts with the current weights; True stops training).
 
     Returns:
         an :class:`~torchrl_lpt.baselines._offline.OfflineRLResult`; ``.policy()`` acts greedily.
@@ -122,8 +125,11 @@ def train_cql(dataset, cfg: CQLConfig | None = None, *, steps: int | None = None
         loss = actor_term + out["loss_qvalue"] + out["loss_cql"] + out["loss_alpha"]
         return loss + out["loss_alpha_prime"] if cfg.with_lagrange else loss
 
+    result = OfflineRLResult(name="cql", actor=actor, loss_module=loss_module, cfg=cfg, obs_dim=dataset.obs_dim,
+                             action_dim=dataset.action_dim, history=[], wall_time=0.0)
     t0 = time.perf_counter()
-    history = fit("CQL", loss_module, groups, transitions, cfg, total_loss=total_loss, steps=steps, seed=seed,
-                  logger=logger, log_every=log_every, progress=progress)
-    return OfflineRLResult(name="cql", actor=actor, loss_module=loss_module, cfg=cfg, obs_dim=dataset.obs_dim,
-                           action_dim=dataset.action_dim, history=history, wall_time=time.perf_counter() - t0)
+    result.history = fit("CQL", loss_module, groups, transitions, cfg, total_loss=total_loss, steps=steps,
+                         seed=seed, logger=logger, log_every=log_every, progress=progress,
+                         callback=None if callback is None else lambda done: callback(done, result))
+    result.wall_time = time.perf_counter() - t0
+    return result

@@ -74,12 +74,15 @@ def iql_reward_scale(dataset) -> float:
 
 
 def train_iql(dataset, cfg: IQLConfig | None = None, *, steps: int | None = None, seed: int = 0, logger=None,
-              log_every: int = 100, progress: bool = True) -> OfflineRLResult:
+              log_every: int = 100, progress: bool = True, callback=None) -> OfflineRLResult:
     """Train IQL on a :class:`~torchrl_lpt.data.TrajectoryDataset`'s transitions.
 
     One Adam step per batch on ``loss_actor + loss_qvalue + loss_value`` (each term
     reaches only its own network), per-network learning rates, then a Polyak
     update of the target networks.
+
+    ``callback(steps_done, result)``: as :func:`~torchrl_lpt.baselines.dt.train_dt`'s (after every
+    step, with the result whose policy acts with the current weights; True stops training).
 
     Returns:
         an :class:`~torchrl_lpt.baselines._offline.OfflineRLResult`; ``.policy()`` acts greedily.
@@ -103,8 +106,11 @@ def train_iql(dataset, cfg: IQLConfig | None = None, *, steps: int | None = None
     def total_loss(out, step):
         return out["loss_actor"] + out["loss_qvalue"] + out["loss_value"]
 
+    result = OfflineRLResult(name="iql", actor=actor, loss_module=loss_module, cfg=cfg, obs_dim=dataset.obs_dim,
+                             action_dim=dataset.action_dim, history=[], wall_time=0.0)
     t0 = time.perf_counter()
-    history = fit("IQL", loss_module, groups, transitions, cfg, total_loss=total_loss, steps=steps, seed=seed,
-                  logger=logger, log_every=log_every, progress=progress)
-    return OfflineRLResult(name="iql", actor=actor, loss_module=loss_module, cfg=cfg, obs_dim=dataset.obs_dim,
-                           action_dim=dataset.action_dim, history=history, wall_time=time.perf_counter() - t0)
+    result.history = fit("IQL", loss_module, groups, transitions, cfg, total_loss=total_loss, steps=steps,
+                         seed=seed, logger=logger, log_every=log_every, progress=progress,
+                         callback=None if callback is None else lambda done: callback(done, result))
+    result.wall_time = time.perf_counter() - t0
+    return result
