@@ -153,6 +153,21 @@ def trajectory_batch(cfg: ModelConfig, batch: int, T: int, seed: int = 0):
     }, [batch])
 
 
+def replay_lengths(batches: int, batch: int, T: int = 1000, seed: int = 0) -> list[list[int]]:
+    """Valid lengths ``[batches][batch]`` of training batches from a locomotion replay dataset: the shape of our
+    walker2d-medium-replay (1 498 trajectories, lengths mean 164, std 150, 20 truncated at 1 000; here 8 +
+    exponential(150) capped at ``T``, 1.3 % at ``T``), drawn in proportion to length as
+    :class:`~torchrl_lpt.data.sampling.LengthProportionalSampler` draws them (padded to the longest: ~2.6x the
+    valid steps)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    pool = np.minimum(T, 8 + rng.exponential(150 * T / 1000, 1500)).astype(int)
+    pool[:20] = T
+    p = pool / pool.sum()
+    return [pool[rng.choice(len(pool), batch, p=p)].tolist() for _ in range(batches)]
+
+
 def train_step(cfg: ModelConfig, generator: str, batch: int, T: int, bf16: bool = False,
                langevin_chunk: int | None = None, activation_checkpoint: bool = False):
     """A closure running one training step of ``cfg`` on a fixed random batch ``[batch, T]`` (the loss as

@@ -1,13 +1,15 @@
 """Regression guard: time the working tree against git refs, side by side in one run.
 
-``python benchmarks/compare.py REF [REF ...] [--rounds 3] [--only train4,train16,plan1,plan16,act1,act16]``
+``python benchmarks/compare.py REF [REF ...] [--rounds 3] [--only train4,train16,train16v,plan1,plan16,act1,act16]``
 
 Each ``REF`` is checked out into a temporary ``git worktree`` (removed at the end); the working tree is
 measured as it is, uncommitted changes included. Every measurement is a fresh process
 (:mod:`benchmarks.compare_worker`) with ``PYTHONPATH`` pointing at its tree, 1 torch thread, glibc malloc
 tuned alike; the sides alternate within each round and the order rotates from round to round (A,B then
 B,A), so that a change of load hits both. Reported: the median over rounds of each side's CPU and wall
-time (training step at batch 4 and 16, planning 1 and 16 envs, acting 1 and 16 envs per call, its first
+time (training step at batch 4 and 16 of full-length trajectories, and at batch 16 of unequal lengths, a
+locomotion replay dataset's (``train16v``: ``benchmarks.common.replay_lengths``), planning 1 and 16 envs,
+acting 1 and 16 envs per call, its first
 and last tenth of the episode) and peak RSS of the training processes, and ``REF / tree`` ratios
 (above 1: the tree is cheaper) with their range over rounds. CPU time is the figure to trust on a shared
 machine; the wall time shows the load.
@@ -38,14 +40,19 @@ from benchmarks.common import HOPPER, ROOT, TINY, Table, machine_info  # noqa: E
 WORKER = Path(__file__).resolve().parent / "compare_worker.py"
 
 # figure -> (worker task, spec); T, steps and repeats are filled in by `figures`
-FIGURES = ("train4", "train16", "plan1", "plan16", "act1", "act16")
+FIGURES = ("train4", "train16", "train16v", "plan1", "plan16", "act1", "act16")
 
 
 def figures(smoke: bool) -> dict:
+    from benchmarks.common import replay_lengths
+
     T, steps = (20, 20) if smoke else (1000, 1000)
+    b16, n_var = (4, 1) if smoke else (16, 4)
     return {
         "train4": ("train", dict(batch=2 if smoke else 4, T=T, repeats=1 if smoke else 2, warmup=1)),
-        "train16": ("train", dict(batch=4 if smoke else 16, T=T, repeats=1, warmup=1)),
+        "train16": ("train", dict(batch=b16, T=T, repeats=1, warmup=1)),
+        # trajectories of unequal length (a locomotion replay dataset's, padded to the batch's longest: T here)
+        "train16v": ("train", dict(batch=b16, T=T, repeats=n_var, warmup=1, lengths=replay_lengths(n_var, b16, T))),
         "plan1": ("plan", dict(n_envs=1, repeats=1 if smoke else 5)),
         "plan16": ("plan", dict(n_envs=4 if smoke else 16, repeats=1 if smoke else 2)),
         "act1": ("act", dict(n_envs=1, steps=steps)),

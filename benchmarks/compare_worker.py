@@ -58,23 +58,31 @@ def task_train(common, cfg, spec: dict) -> dict:
         pass
     opt = torch.optim.Adam(loss.parameters(), lr=1e-4)
     td = common.trajectory_batch(cfg, spec["batch"], spec["T"])
+    # spec["lengths"]: one batch per repeat, trajectories of these valid lengths right-padded to the longest (as
+    # the trainer's CropToLongest leaves them; the mean over the batches is reported: they differ); otherwise
+    # every step on the same full-length batch
+    lengths = spec.get("lengths")
+    batches = [td] if not lengths else [
+        td.apply(lambda x, n=max(l): x[:, :n] if x.ndim >= 2 else x.clone())
+        .set("mask", torch.arange(max(l))[None] < torch.tensor(l)[:, None]) for l in lengths]
 
-    def step():
-        out = loss(td)
+    def step(batch):
+        out = loss(batch)
         opt.zero_grad()
         (out["loss_action"] + out["loss_return"]).backward()
         opt.step()
 
     for _ in range(spec.get("warmup", 1)):
-        step()
+        step(batches[0])
     cpu, wall = [], []
-    for _ in range(spec["repeats"]):
+    for r in range(spec["repeats"]):
         c0, w0 = _cpu_wall()
-        step()
+        step(batches[r % len(batches)])
         c1, w1 = _cpu_wall()
         cpu.append(c1 - c0)
         wall.append(w1 - w0)
-    return {"cpu_s": statistics.median(cpu), "wall_s": statistics.median(wall),
+    average = statistics.mean if lengths else statistics.median
+    return {"cpu_s": average(cpu), "wall_s": average(wall),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 

@@ -107,6 +107,9 @@ class LPTConfig:
         langevin_chunk, activation_checkpoint: memory for compute, the same maths (docs/performance.md,
             "Memory"): the sampler takes ``langevin_chunk`` trajectories at a time (None: the batch), and the
             generator recomputes its blocks in the MLE backward instead of keeping their activations.
+        bucket_by_length: compute for nothing, the same maths: the loss runs a batch's trajectories in groups of
+            similar length, each cut to its longest (``LPTLoss(bucket_by_length=)``; docs/performance.md,
+            "Trajectories of unequal length"). Default True.
 
     Planning (Algorithm 2):
         plan_langevin_steps, plan_step_size: the planning sampler (official: 20 steps). A return head that
@@ -172,6 +175,7 @@ class LPTConfig:
     langevin_step_size: float = _field(OFFICIAL_LANGEVIN_STEP)
     langevin_chunk: int | None = _field(None)
     activation_checkpoint: bool = _field(False)
+    bucket_by_length: bool = _field(True)
     # planning
     plan_langevin_steps: int = _field(PLAN_LANGEVIN_STEPS)
     plan_step_size: float = _field(OFFICIAL_LANGEVIN_STEP)
@@ -268,6 +272,7 @@ class LPTConfig:
                                                               and self.langevin_chunk >= 1),
              "None or an int >= 1 (trajectories per chunk)"),
             ("activation_checkpoint", isinstance(self.activation_checkpoint, bool), "True or False"),
+            ("bucket_by_length", isinstance(self.bucket_by_length, bool), "True or False"),
             # 0: the start is the plan (the best training chain with plan_init='chain', a prior draw with 'noise')
             ("plan_langevin_steps", self.plan_langevin_steps >= 0, ">= 0"),
             ("plan_step_size", self.plan_step_size > 0, "> 0"),

@@ -146,7 +146,8 @@ def build_loss(spec: dict, cfg: LPTConfig, **loss_kwargs) -> LPTLoss:
     return LPTLoss(*make_lpt_modules(spec, cfg), langevin_steps=cfg.langevin_steps,
                    langevin_steps_persistent=cfg.langevin_steps_persistent,
                    langevin_step_size=cfg.langevin_step_size,
-                   return_weight=cfg.return_weight, langevin_chunk=cfg.langevin_chunk, **loss_kwargs)
+                   return_weight=cfg.return_weight, langevin_chunk=cfg.langevin_chunk,
+                   bucket_by_length=cfg.bucket_by_length, **loss_kwargs)
 
 
 def make_optimizer(loss: nn.Module, cfg: LPTConfig) -> torch.optim.Optimizer:

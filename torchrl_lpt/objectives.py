@@ -11,14 +11,40 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from .langevin import (OFFICIAL_LANGEVIN_STEP, RowChunks, eval_mode, frozen_parameters, langevin_sample,
+from .langevin import (OFFICIAL_LANGEVIN_STEP, LangevinResult, RowChunks, eval_mode, frozen_parameters, langevin_sample,
                        standard_normal_log_prob)
 from .modules.wiring import find_part, latent_key, single_in_key
 
-__all__ = ["LPTLoss"]
+__all__ = ["LPTLoss", "length_groups"]
 
 REDUCTIONS = ("mean", "sum", "none")
 _compiling = torch.compiler.is_compiling  # True while dynamo traces (a name of its own: tests patch it here)
+# What one more group of rows costs (bucket_by_length), in padded steps of one row: the modules' fixed
+# work per call. On a CPU 384-1 024 did best on the walker2d model of docs/performance.md ("Trajectories
+# of unequal length"); elsewhere a call's launch cost is larger and only much padding is worth a group.
+GROUP_OVERHEAD_STEPS = {"cpu": 512}
+_OTHER_DEVICE_OVERHEAD_STEPS = 4096
+
+
+def length_groups(lengths: list[int], overhead: float, max_cuts: int = 64) -> list[tuple[list[int], int]]:
+    """Rows grouped by their valid length: ``[(rows, longest length in the group)]``, the partition of the rows
+    sorted by length (longest first) whose ``sum over groups (rows x longest) + overhead x groups`` is least
+    (exact dynamic programme; with more than ``max_cuts`` rows, groups start at every ``B / max_cuts``-th row
+    only). Equal lengths give one group."""
+    order = sorted(range(len(lengths)), key=lambda i: -lengths[i])
+    l = [lengths[i] for i in order]
+    B = len(l)
+    stride = max(1, -(-B // max_cuts))
+    cuts = list(range(0, B, stride)) + [B]
+    best = {0: (0.0, None)}  # cut position -> (least cost of the rows before it, previous cut)
+    for j in cuts[1:]:
+        best[j] = min((best[i][0] + (j - i) * l[i] + overhead, i) for i in cuts if i < j)
+    groups, j = [], B
+    while j:
+        i = best[j][1]
+        groups.append(([order[r] for r in range(i, j)], l[i]))
+        j = i
+    return groups[::-1]
 
 
 class _Batch(NamedTuple):
@@ -114,6 +140,13 @@ class LPTLoss(LossModule):
         langevin_chunk (int, optional): the sampler evaluates the batch this many trajectories at a time
             (each trajectory's posterior is its own: the same ``z0``, to float rounding), so its memory is
             one chunk's graph instead of the batch's. Default None: the whole batch at once.
+        bucket_by_length (bool): run the trajectories of a padded batch in groups of similar length, each
+            cut to its longest (:func:`length_groups`), where that saves compute: a trajectory's terms do
+            not read the padding after it, so the values and gradients are the batch's (to float
+            rounding) at a fraction of the work when lengths differ (locomotion: about 2.7x fewer padded
+            steps, docs/performance.md). Needs the documented generator (a ``TensorDictModule`` of a
+            :class:`~torchrl_lpt.modules.TrajectoryGenerator`) and a mask; not under ``torch.compile``.
+            Default True.
         check_inputs (bool): validate shapes, keys and finiteness (host syncs). Default True. Under
             ``torch.compile`` the value checks (finite returns, right-padded masks) are skipped: they
             are data-dependent; shapes and dtypes are still checked.
@@ -197,6 +230,7 @@ class LPTLoss(LossModule):
         reduction: str | None = None,
         check_inputs: bool = True,
         langevin_chunk: int | None = None,
+        bucket_by_length: bool = True,
     ):
         super().__init__()
         # references to parts of the modules, not registered again (the state_dict stays the modules')
@@ -221,6 +255,9 @@ class LPTLoss(LossModule):
                                            or langevin_chunk < 1):
             raise ValueError(f"langevin_chunk must be None or an int >= 1 (trajectories per chunk), got {langevin_chunk!r}")
         self.langevin_chunk = langevin_chunk
+        if not isinstance(bucket_by_length, bool):
+            raise ValueError(f"bucket_by_length must be True or False, got {bucket_by_length!r}")
+        self.bucket_by_length = bucket_by_length
         reduction = "mean" if reduction is None else reduction
         if reduction not in REDUCTIONS:
             raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
@@ -405,12 +442,41 @@ class LPTLoss(LossModule):
                            f"set the loss key: loss.set_keys({'action_pred' if role.startswith('traj') else 'return_pred'}=...)")
         return value
 
+    def _fast_generator(self) -> bool:
+        """The documented generator: a ``TensorDictModule`` reading ``(observation, action, latent)`` whose module
+        has ``log_prob_fn`` (the sampler's fast path; what :meth:`_groups` may crop)."""
+        gen = self.trajectory_generator
+        return type(gen) is TensorDictModule and hasattr(gen.module, "log_prob_fn") and len(gen.in_keys) == 3 \
+            and gen.in_keys[2] == self._latent_key
+
+    def _groups(self, batch: _Batch) -> list[tuple[torch.Tensor, _Batch]] | None:
+        """``[(row index, the rows' batch cut to their longest)]`` (``bucket_by_length``), or None: the batch
+        as it is (no mask, no padding to save, another generator, or compiling)."""
+        if not self.bucket_by_length or batch.mask is None or _compiling() or not self._fast_generator():
+            return None
+        lengths = batch.mask.sum(1).tolist()  # one host sync
+        T = batch.mask.shape[1]
+        device = batch.mask.device
+        overhead = GROUP_OVERHEAD_STEPS.get(device.type, _OTHER_DEVICE_OVERHEAD_STEPS)
+        groups = length_groups(lengths, overhead)
+        if len(groups) == 1 and groups[0][1] == T:
+            return None
+        step_keys = self.trajectory_generator.in_keys[:2]
+        out = []
+        for rows, length in groups:
+            index = torch.tensor(rows, device=device)
+            td = batch.modules_td[index]
+            for key in step_keys:
+                td.set(key, td.get(key)[:, :length])
+            cut = (lambda x: None if x is None else x[index, :length])
+            out.append((index, _Batch(td, cut(batch.action), batch.y[index], cut(batch.mask), cut(batch.action_mask),
+                                      batch.n_valid)))
+        return out
+
     def _target(self, batch: _Batch):
         """The sampler's target ``z0 -> log p(z0 | tau, y)`` ``[B]`` (up to a constant)."""
         gen = self.trajectory_generator
-        fast = type(gen) is TensorDictModule and hasattr(gen.module, "log_prob_fn") and len(gen.in_keys) == 3 \
-            and gen.in_keys[2] == self._latent_key
-        if fast:
+        if self._fast_generator():
             # the documented fast path: the generator computes its z-independent part once
             td = batch.modules_td
             trajectory_log_prob = gen.module.log_prob_fn(td.get(gen.in_keys[0]), td.get(gen.in_keys[1]),
@@ -434,7 +500,8 @@ class LPTLoss(LossModule):
         """The sampler's target ``z0 -> log p(z0 | tau, y)`` (up to a constant), ``[B]``, for this batch."""
         return self._target(self._read(tensordict))
 
-    def sample_posterior(self, tensordict: TensorDictBase, *, energy_after: bool = True, _batch: _Batch | None = None):
+    def sample_posterior(self, tensordict: TensorDictBase, *, energy_after: bool = True, _batch: _Batch | None = None,
+                         _groups: list | None | bool = False):
         """Langevin ``z0 ~ p(z0 | tau, y)`` from the batch's chains (or noise). Returns a :class:`LangevinResult`;
         ``energy_after=False`` skips the evaluation at the result (``log_prob_final`` is then None): one
         forward of the three modules less.
@@ -446,6 +513,7 @@ class LPTLoss(LossModule):
         parameter gradients.
         """
         batch = self._read(tensordict) if _batch is None else _batch
+        groups = self._groups(batch) if _groups is False else _groups
         B = batch.action.shape[0]
         z_init, steps = self._initial_chains(tensordict, B, batch.action.device)
         modules = (self.prior, self.trajectory_generator, self.return_head)
@@ -461,32 +529,53 @@ class LPTLoss(LossModule):
         # with respect to z0 alone); dynamo cannot trace requires_grad_ on parameters: not compiled
         frozen = contextlib.nullcontext() if _compiling() else frozen_parameters(*modules)
         chunk = self.langevin_chunk
+        # the rows in groups (bucket_by_length): the sampler sees them in the groups' order, one part per group
+        # (and per chunk of it); a trajectory's posterior does not read the other rows
+        parts = [(None, batch)] if groups is None else groups
+        perm = None if groups is None else torch.cat([index for index, _ in groups])
         with eval_mode(*modules), frozen:
-            if chunk is None or chunk >= B:
+            if groups is None and (chunk is None or chunk >= B):
                 target = self._target(batch)
-            else:  # one chunk's graph at a time (RowChunks): a trajectory's posterior does not read the others
-                chunks = [slice(i, min(i + chunk, B)) for i in range(0, B, chunk)]
-                target = RowChunks([(rows, self._target(_rows(batch, rows))) for rows in chunks])
-            return langevin_sample(
+            else:  # one part's graph at a time (RowChunks)
+                pieces, start = [], 0
+                for _, part in parts:
+                    n = part.action.shape[0]
+                    step = n if chunk is None else chunk
+                    pieces += [(slice(start + i, start + min(i + step, n)),
+                                self._target(_rows(part, slice(i, i + step)))) for i in range(0, n, step)]
+                    start += n
+                target = RowChunks(pieces)
+            result = langevin_sample(
                 target,
-                z_init,
+                z_init if perm is None else z_init[perm],
                 n_steps=n_steps,
                 step_size=self.langevin_step_size,
                 noise=self.langevin_noise,
                 grad_clip=self.langevin_grad_clip,
-                steps_per_sample=steps,
+                steps_per_sample=steps if perm is None or steps is None else steps[perm],
                 final_log_prob=energy_after,
             )
+        if perm is None:
+            return result
+        inv = torch.argsort(perm)
+        return LangevinResult(result.z0[inv], result.log_prob_init[inv],
+                              None if result.log_prob_final is None else result.log_prob_final[inv])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = self._read(tensordict)
         # the energy at the sampled z0 costs a forward of its own: only when it is selected (select_out_keys)
         energy_after = "energy_after" in self.out_keys
-        sample = self.sample_posterior(tensordict, energy_after=energy_after, _batch=batch)
+        groups = self._groups(batch)
+        sample = self.sample_posterior(tensordict, energy_after=energy_after, _batch=batch, _groups=groups)
         z0 = sample.z0  # detached: Algorithm 1 takes the MLE step at the sampled z0
 
-        lp_action = self._action_log_prob(batch, z0)  # [B]
-        lp_return, return_pred = self._return_log_prob(batch)  # [B]; the latent of z0 is in modules_td
+        if groups is None:
+            lp_action = self._action_log_prob(batch, z0)  # [B]
+            lp_return, return_pred = self._return_log_prob(batch)  # [B]; the latent of z0 is in modules_td
+        else:  # each group of rows cut to its longest (bucket_by_length), back in the batch's order
+            inv = torch.argsort(torch.cat([index for index, _ in groups]))
+            lp_action = torch.cat([self._action_log_prob(part, z0[index]) for index, part in groups])[inv]
+            lp_return, return_pred = self._return_log_prob(batch, z0)
         B = lp_action.shape[0]
         return_error = (return_pred.detach() - batch.y).abs()
         energies = {"energy_before": -sample.log_prob_init}

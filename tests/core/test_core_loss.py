@@ -43,8 +43,9 @@ def loss_and_grads(loss, td):
     return out, {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None}
 
 
-def test_padding_changes_no_loss_and_no_gradient():
-    loss = make_loss(langevin_noise=False, langevin_steps_persistent=3)
+@pytest.mark.parametrize("bucket_by_length", [False, True])
+def test_padding_changes_no_loss_and_no_gradient(bucket_by_length):
+    loss = make_loss(langevin_noise=False, langevin_steps_persistent=3, bucket_by_length=bucket_by_length)
     td = batch(T=7)
     lengths = torch.tensor([7, 4, 2])
     td["z0_chain"] = torch.randn(3, *LATENT)
@@ -101,6 +102,53 @@ def test_a_selection_without_energy_after_skips_its_forward_and_changes_nothing_
     for k in grads["full"]:
         assert torch.equal(grads["full"][k], grads["lean"][k]), k
     assert "z0" in lean.out_keys  # the chains' key stays in any selection
+
+
+def test_rows_grouped_by_length_give_what_each_trajectory_gives_alone():
+    """bucket_by_length: the batch runs in groups of rows cut to their longest; z0, the energies, the losses and
+    the gradients are the whole padded batch's, and each row's z0 and energy are what that trajectory gives
+    alone, unpadded (an independent reference: no batch, no padding, no grouping)."""
+    torch.manual_seed(0)
+    loss = make_loss(langevin_noise=False, langevin_steps_persistent=3, bucket_by_length=False)
+    lengths = [700, 3, 30, 10, 650, 20]
+    B, T = len(lengths), max(lengths)
+    td = pad(batch(B=B, T=T), T, lengths)
+    td["z0_chain"] = torch.randn(B, *LATENT)
+    td["z0_chain_valid"] = torch.ones(B, dtype=torch.bool)
+    whole, g_whole = loss_and_grads(loss, td.clone())
+    seen = []
+    hook = loss.trajectory_generator.module.register_forward_pre_hook(lambda m, args: seen.append(args[0].shape[:2]))
+    loss.bucket_by_length = True
+    grouped, g_grouped = loss_and_grads(loss, td.clone())
+    hook.remove()
+    # the MLE forward: the two longest rows (700, 650) in one call, the four others cut to 30 steps
+    assert sorted(tuple(s) for s in seen) == [(2, 700), (4, 30)], seen
+    for key in ("z0", "energy_before", "energy_after", "loss_action", "loss_return", "return_error"):
+        torch.testing.assert_close(grouped[key], whole[key], rtol=1e-5, atol=1e-5, msg=key)
+    assert g_whole.keys() == g_grouped.keys() and len(g_whole) > 10
+    for name in g_whole:
+        torch.testing.assert_close(g_grouped[name], g_whole[name], rtol=1e-4, atol=1e-6, msg=name)
+    loss.reduction = "none"
+    per_row = loss(td.clone())
+    for i, n in enumerate(lengths):
+        alone = loss(td[i:i + 1].clone().apply(lambda x: x[:, :n] if x.ndim >= 2 and x.shape[1] == T else x))
+        torch.testing.assert_close(per_row["z0"][i], alone["z0"][0], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(per_row["energy_before"][i], alone["energy_before"][0], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="bucket_by_length"):
+        make_loss(bucket_by_length="yes")
+
+
+def test_length_groups_trade_padding_for_calls():
+    from torchrl_lpt.objectives import length_groups
+
+    assert length_groups([5] * 16, 64) == [(list(range(16)), 5)]  # equal lengths: one group
+    assert length_groups([100] * 15 + [1000], 64) == [([15], 1000), (list(range(15)), 100)]
+    assert length_groups([3, 1, 2], 0) == [([0], 3), ([2], 2), ([1], 1)]  # free calls: no padding at all
+    assert length_groups([3, 1, 2], 1e9) == [([0, 2, 1], 3)]  # costly calls: one group
+    lengths = list(torch.randint(1, 1000, (300,)).tolist())
+    groups = length_groups(lengths, 64)
+    assert sorted(r for rows, _ in groups for r in rows) == list(range(300)) and len(groups) <= 64
+    assert all(length == max(lengths[r] for r in rows) for rows, length in groups)
 
 
 def test_langevin_in_chunks_and_recomputed_blocks_change_nothing_but_memory():

@@ -179,7 +179,7 @@ SHARED_DEFAULTS = {
     "langevin_steps": ("LPTLoss", "langevin_steps"),
     "langevin_steps_persistent": ("LPTLoss", "langevin_steps_persistent"),
     "langevin_step_size": ("LPTLoss", "langevin_step_size"), "return_weight": ("LPTLoss", "return_weight"),
-    "langevin_chunk": ("LPTLoss", "langevin_chunk"),
+    "langevin_chunk": ("LPTLoss", "langevin_chunk"), "bucket_by_length": ("LPTLoss", "bucket_by_length"),
     "activation_checkpoint": ("TrajectoryGenerator", "activation_checkpoint"),
     "guidance_weight": ("LPTActor", "guidance_weight"), "plan_langevin_steps": ("LPTActor", "langevin_steps"),
     "plan_step_size": ("LPTActor", "langevin_step_size"),

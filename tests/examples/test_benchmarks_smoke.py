@@ -56,11 +56,12 @@ def test_compare_times_the_tree_against_a_ref_and_prints_the_ratios(tmp_path, ca
     from benchmarks.compare import main as compare
 
     root = Path(__file__).resolve().parents[2]
-    result = compare(["HEAD", "--smoke", "--rounds", "1", "--only", "train4,act1", "--out", str(tmp_path / "cmp")])
+    result = compare(["HEAD", "--smoke", "--rounds", "1", "--only", "train4,train16v,act1",
+                      "--out", str(tmp_path / "cmp")])
     printed = capsys.readouterr().out
     assert "Working tree vs HEAD" in printed and "HEAD / tree" in printed
     figures = [row[0] for row in result["table"]]
-    assert {"train4", "act1"} == set(figures)
+    assert {"train4", "train16v", "act1"} == set(figures)
     assert any("peak RSS" in row[1] for row in result["table"])
     assert all(row[4].endswith("x") for row in result["table"])  # the ratio column
     assert (tmp_path / "cmp.md").read_text().count("|") > 10
