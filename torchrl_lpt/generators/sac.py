@@ -50,6 +50,9 @@ from torch import nn
 from ..eval import evaluate, keep_num_threads
 from ..serialization import atomic_save, safe_load
 from ..data.references import D4RL_REF_SCORES
+from ..envs.antgoal import register as _register_antgoal
+
+_register_antgoal()  # torchrl_lpt/AntGoal-v0, the AntMaze behaviour policy's task (envs/antgoal.py)
 
 __all__ = [
     "SACConfig",
