@@ -46,16 +46,26 @@ MAX_TARGET_SCALES = 100.0
 
 
 class RowChunks:
-    """``z0 -> log pi(z0)`` ``[B]`` as independent row chunks: ``parts`` is ``[(rows, log_pi_rows)]`` with
-    ``rows`` slices covering ``0..B``. Where each row's value depends on its own row only (the trajectories
-    of a batch, given their ``z0``), :func:`langevin_sample` takes the gradient chunk by chunk, so autograd
-    holds one chunk's graph at a time; the values and gradients are the same as of the whole batch."""
+    """``z0 -> log pi(z0)`` ``[B]`` as independent row chunks: ``parts`` is ``[(rows, log_pi_rows)]``, where
+    ``rows`` (slices, or index tensors in any order) cover ``0..B`` once. Where each row's value depends on
+    its own row only (the trajectories of a batch, given their ``z0``), :func:`langevin_sample` takes the
+    gradient chunk by chunk, so autograd holds one chunk's graph at a time; the values and gradients are
+    the same as of the whole batch, in the batch's row order."""
 
-    def __init__(self, parts: list[tuple[slice, Callable[[torch.Tensor], torch.Tensor]]]):
+    def __init__(self, parts: list[tuple[slice | torch.Tensor, Callable[[torch.Tensor], torch.Tensor]]]):
         self.parts = parts
+        # index tensors (length groups) come in the groups' order: the inverse permutation puts rows back
+        self._inverse = None
+        if any(isinstance(rows, torch.Tensor) for rows, _ in parts):
+            self._inverse = torch.argsort(torch.cat([rows for rows, _ in parts]))
+
+    def restore(self, values: list[torch.Tensor]) -> torch.Tensor:
+        """The parts' values (concatenated in the parts' order) in the batch's row order."""
+        out = torch.cat(values)
+        return out if self._inverse is None else out[self._inverse.to(out.device)]
 
     def __call__(self, z0: torch.Tensor) -> torch.Tensor:
-        return torch.cat([fn(z0[rows]) for rows, fn in self.parts])
+        return self.restore([fn(z0[rows]) for rows, fn in self.parts])
 
 
 def _value_and_grad(log_prob_fn, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -69,7 +79,9 @@ def _value_and_grad(log_prob_fn, z: torch.Tensor) -> tuple[torch.Tensor, torch.T
             (grad,) = torch.autograd.grad(lp.sum(), zc)
         values.append(lp.detach())
         grads.append(grad)
-    return (values[0], grads[0]) if len(parts) == 1 else (torch.cat(values), torch.cat(grads))
+    if not isinstance(log_prob_fn, RowChunks):
+        return values[0], grads[0]
+    return log_prob_fn.restore(values), log_prob_fn.restore(grads)  # one part too: its rows may be reordered
 
 
 @dataclass

@@ -497,8 +497,13 @@ class LPTLoss(LossModule):
         return log_prob
 
     def log_posterior(self, tensordict: TensorDictBase):
-        """The sampler's target ``z0 -> log p(z0 | tau, y)`` (up to a constant), ``[B]``, for this batch."""
-        return self._target(self._read(tensordict))
+        """The sampler's target ``z0 -> log p(z0 | tau, y)`` (up to a constant), ``[B]``, for this batch (with
+        ``bucket_by_length``, a :class:`~torchrl_lpt.langevin.RowChunks` over the length groups)."""
+        batch = self._read(tensordict)
+        groups = self._groups(batch)
+        if groups is None:
+            return self._target(batch)
+        return RowChunks([(index, self._target(part)) for index, part in groups])
 
     def sample_posterior(self, tensordict: TensorDictBase, *, energy_after: bool = True, _batch: _Batch | None = None,
                          _groups: list | None | bool = False):
@@ -609,12 +614,24 @@ class LPTLoss(LossModule):
         ``mask`` defaults to the batch's; constants of the likelihood are dropped.
         """
         batch = self._read(tensordict)
+        mask = batch.mask if mask is None else mask
+        groups = self._groups(batch)
+        if groups is not None:  # each group cut to its longest (bucket_by_length), then padded back with 0
+            out = None
+            for index, part in groups:
+                lp = self._step_log_prob(part, z[index], mask[index, :part.action.shape[1]])
+                if out is None:
+                    out = lp.new_zeros(mask.shape)
+                out[index, :lp.shape[1]] = lp
+            return out
+        return self._step_log_prob(batch, z, mask)
+
+    def _step_log_prob(self, batch: _Batch, z: torch.Tensor, mask) -> torch.Tensor:
         td = batch.modules_td
         td.set(self._latent_key, z)
         self.trajectory_generator(td)
         pred = self._get_output(td, self.tensor_keys.action_pred, self.trajectory_generator, "trajectory_generator")
-        return self.action_likelihood.step_log_prob(pred, batch.action, batch.mask if mask is None else mask,
-                                                    batch.action_mask)
+        return self.action_likelihood.step_log_prob(pred, batch.action, mask, batch.action_mask)
 
     def predict_return(self, z: torch.Tensor) -> torch.Tensor:
         """The return head's prediction ``r_gamma(z)`` ``[B]`` (data units), through its keys."""

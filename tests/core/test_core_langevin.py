@@ -114,3 +114,23 @@ def test_a_diverging_plan_is_a_clear_error():
     prior, head = make_prior(latent, "mlp"), make_return_head(latent, hidden=16).module
     with pytest.raises(FloatingPointError, match="planning diverged.*lower the step size"):
         infer_plan(prior, head, torch.zeros(2), latent, n_steps=50, step_size=1e30)
+
+
+def test_row_chunks_in_any_row_order_give_the_batch_order_back():
+    """RowChunks parts may be index tensors in any order (length groups), one part included: the values and the
+    gradients come back in the batch's row order, as the plain target gives them."""
+    from torchrl_lpt.langevin import RowChunks, _value_and_grad
+
+
+    def target(z):  # row i's value reads row i only
+        return (z.pow(2) * torch.arange(1.0, 4.0)).sum(-1) + z[:, 0]
+
+    z = torch.randn(5, 3)
+    ref_value, ref_grad = _value_and_grad(target, z)
+    for parts in ([torch.tensor([3, 0, 4, 1, 2])], [torch.tensor([4, 2]), torch.tensor([0, 3, 1])],
+                  [slice(0, 2), slice(2, 5)]):
+        chunks = RowChunks([(rows, target) for rows in parts])
+        value, grad = _value_and_grad(chunks, z)
+        torch.testing.assert_close(value, ref_value)
+        torch.testing.assert_close(grad, ref_grad)
+        torch.testing.assert_close(chunks(z), target(z))

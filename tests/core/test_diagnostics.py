@@ -115,6 +115,34 @@ def test_one_step_trajectories_are_diagnosed():
     assert d.info_gain_future == d.info_gain_future  # not NaN
 
 
+def test_trajectories_of_unequal_length_give_the_same_figures_grouped_by_length():
+    """bucket_by_length in the diagnostics (the posterior chains and every per-step likelihood run on length
+    groups): the same figures as on the padded batch, to float rounding."""
+    from dataclasses import asdict
+
+    torch.manual_seed(0)
+    gen = make_trajectory_generator(2, 1, latent_shape=LATENT, context_length=2, hidden=32, n_layers=1, n_heads=2,
+                                    max_timestep=700, dropout=0.0, action_low=-1.0, action_high=1.0)
+    loss = LPTLoss(make_prior(LATENT, "mlp"), gen, make_return_head(LATENT, hidden=32), langevin_step_size=0.1).eval()
+    T = 600
+    lengths = torch.tensor([600, 2, 550, 5, 3, 7, 600, 4])
+    data = TensorDict({"observation": torch.randn(8, T, 2), "action": torch.rand(8, T, 1) * 2 - 1,
+                       "return": torch.rand(8), "mask": torch.arange(T)[None] < lengths[:, None]}, [8])
+    seen = []
+    hook = loss.trajectory_generator.module.register_forward_pre_hook(lambda m, args: seen.append(args[0].shape[:2]))
+    figures = {}
+    for grouped in (False, True):
+        loss.bucket_by_length = grouped
+        seen.clear()
+        figures[grouped] = asdict(plan_diagnostics(loss, data, target_return=1.0, posterior_steps=4, plan_steps=3))
+        assert any(t < T for _, t in seen) == grouped, seen  # the grouped run cut the short rows
+    hook.remove()
+    assert figures[True].keys() == figures[False].keys()
+    for key, value in figures[False].items():
+        if isinstance(value, float):
+            assert figures[True][key] == pytest.approx(value, rel=1e-4, abs=1e-5), key
+
+
 def test_several_guidance_weights_share_the_posterior_and_plan_each():
     """One call with (w1, w5): the same posterior figures for both weights, w1's plan as in a call with w1
     alone, and a larger w pushes the plan's predicted return towards a target above the data."""
