@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from .langevin import (OFFICIAL_LANGEVIN_STEP, LangevinResult, RowChunks, eval_mode, frozen_parameters, langevin_sample,
+from .langevin import (OFFICIAL_LANGEVIN_STEP, RowChunks, eval_mode, frozen_parameters, langevin_sample,
                        standard_normal_log_prob)
 from .modules.wiring import find_part, latent_key, single_in_key
 
@@ -534,37 +534,28 @@ class LPTLoss(LossModule):
         # with respect to z0 alone); dynamo cannot trace requires_grad_ on parameters: not compiled
         frozen = contextlib.nullcontext() if _compiling() else frozen_parameters(*modules)
         chunk = self.langevin_chunk
-        # the rows in groups (bucket_by_length): the sampler sees them in the groups' order, one part per group
-        # (and per chunk of it); a trajectory's posterior does not read the other rows
-        parts = [(None, batch)] if groups is None else groups
-        perm = None if groups is None else torch.cat([index for index, _ in groups])
+        # the rows in groups (bucket_by_length), one RowChunks part per group (and per chunk of it), indexed by
+        # the group's rows: RowChunks puts the values and gradients back in the batch's order
+        if groups is None:
+            groups = [(slice(0, B), batch)]
         with eval_mode(*modules), frozen:
-            if groups is None and (chunk is None or chunk >= B):
+            if len(groups) == 1 and isinstance(groups[0][0], slice) and (chunk is None or chunk >= B):
                 target = self._target(batch)
-            else:  # one part's graph at a time (RowChunks)
-                pieces, start = [], 0
-                for _, part in parts:
-                    n = part.action.shape[0]
-                    step = n if chunk is None else chunk
-                    pieces += [(slice(start + i, start + min(i + step, n)),
-                                self._target(_rows(part, slice(i, i + step)))) for i in range(0, n, step)]
-                    start += n
-                target = RowChunks(pieces)
-            result = langevin_sample(
+            else:  # one part's graph at a time
+                step = B if chunk is None else chunk
+                target = RowChunks([(slice(i, i + step) if isinstance(index, slice) else index[i:i + step],
+                                     self._target(_rows(part, slice(i, i + step))))
+                                    for index, part in groups for i in range(0, part.action.shape[0], step)])
+            return langevin_sample(
                 target,
-                z_init if perm is None else z_init[perm],
+                z_init,
                 n_steps=n_steps,
                 step_size=self.langevin_step_size,
                 noise=self.langevin_noise,
                 grad_clip=self.langevin_grad_clip,
-                steps_per_sample=steps if perm is None or steps is None else steps[perm],
+                steps_per_sample=steps,
                 final_log_prob=energy_after,
             )
-        if perm is None:
-            return result
-        inv = torch.argsort(perm)
-        return LangevinResult(result.z0[inv], result.log_prob_init[inv],
-                              None if result.log_prob_final is None else result.log_prob_final[inv])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = self._read(tensordict)
