@@ -39,20 +39,20 @@ def test_the_observation_is_the_ant_then_the_goal_relative_to_it():
     np.testing.assert_array_equal(obs_a, obs_b)  # a seed fixes the start and the goal
 
 
-def test_the_reward_is_progress_per_second_minus_the_control_cost():
-    env = AntGoalEnv(ctrl_cost=0.05)
+def test_the_reward_is_progress_per_second_plus_staying_healthy_minus_the_control_cost():
+    env = AntGoalEnv(ctrl_cost=0.05, healthy_reward=1.0)
     env.reset(seed=1)
     before = np.linalg.norm(env.goal - _ant(env).data.qpos[:2])
     action = np.full(8, 0.5)
     obs, reward, terminated, truncated, info = env.step(action)
     after = np.linalg.norm(env.goal - _ant(env).data.qpos[:2])
-    assert not info["success"]
-    np.testing.assert_allclose(reward, (before - after) / 0.05 - 0.05 * 8 * 0.25, rtol=1e-6)
+    assert not info["success"] and not terminated
+    np.testing.assert_allclose(reward, (before - after) / 0.05 + 1.0 - 0.05 * 8 * 0.25, rtol=1e-6)
     assert info["distance"] == pytest.approx(after)
 
 
 def test_reaching_the_goal_pays_the_bonus_and_draws_the_next_goal():
-    env = AntGoalEnv(goal_bonus=10.0, ctrl_cost=0.0)
+    env = AntGoalEnv(goal_bonus=10.0, ctrl_cost=0.0, healthy_reward=0.0)
     env.reset(seed=2)
     goal = env.goal.copy()
     _move_ant(env, goal + [0.1, 0.0])
@@ -70,8 +70,10 @@ def test_an_unhealthy_torso_height_ends_the_episode_and_the_registered_env_has_a
     env = AntGoalEnv()
     env.reset(seed=0)
     _move_ant(env, _ant(env).data.qpos[:2], z=1.5)  # above the healthy range (it falls 1 cm in a step)
-    *_, terminated, truncated, _ = env.step(np.zeros(8))
+    before = env._distance = float(np.linalg.norm(env.goal - _ant(env).data.qpos[:2]))
+    _, reward, terminated, truncated, info = env.step(np.zeros(8))
     assert terminated and not truncated
+    np.testing.assert_allclose(reward, (before - info["distance"]) / 0.05, rtol=1e-6)  # no healthy reward
     register()
     made = gym.make(ENV_ID)
     assert made.spec.max_episode_steps == 500

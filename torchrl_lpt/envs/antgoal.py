@@ -8,7 +8,9 @@ cells of 4 m, no inner walls): each episode starts where the maze puts the ant a
 * Observation ``[29]`` float32: the ant's 27 (``AntMaze``'s ``observation`` without contact forces: torso
   height, orientation, joint angles, then the velocities), then goal minus the ant's ``(x, y)`` (world
   frame). A waypoint driver gives the same policy the next waypoint as its goal.
-* Reward: progress towards the goal per second (distance before minus after, over ``dt`` = 0.05 s), minus
+* Reward: progress towards the goal per second (distance before minus after, over ``dt`` = 0.05 s), plus
+  ``healthy_reward`` per step the torso is in ``healthy_z`` (Ant-v5's 1.0: without it every step costs
+  control and the quickest way out, flipping over, is what SAC learns first), minus
   ``ctrl_cost * |a|^2``, plus ``goal_bonus`` when the ant comes within 0.45 m of the goal (AntMaze's
   success radius); a new goal is then drawn and the episode goes on, as a driver moves on to the next
   waypoint. ``info``: ``success`` (a goal reached at this step), ``goals_reached``, ``distance``.
@@ -46,12 +48,14 @@ class AntGoalEnv(gym.Env):
         goal_bonus: reward for reaching a goal.
         ctrl_cost: weight of ``|a|^2`` in the reward.
         healthy_z: the torso heights (m) outside which the episode ends.
+        healthy_reward: reward for each step that does not end the episode.
     """
 
     metadata = {"render_modes": []}
 
     def __init__(self, goal_distance: tuple[float, float] = (1.0, 6.0), goal_bonus: float = 10.0,
-                 ctrl_cost: float = 0.05, healthy_z: tuple[float, float] = (0.2, 1.0)):
+                 ctrl_cost: float = 0.05, healthy_z: tuple[float, float] = (0.2, 1.0),
+                 healthy_reward: float = 1.0):
         import gymnasium_robotics
 
         low, high = goal_distance
@@ -64,6 +68,7 @@ class AntGoalEnv(gym.Env):
                                  include_cfrc_ext_in_observation=False).unwrapped
         self.goal_distance, self.goal_bonus, self.ctrl_cost, self.healthy_z = (low, high), goal_bonus, ctrl_cost, \
             healthy_z
+        self.healthy_reward = healthy_reward
         maze = self.maze_env.maze
         free = [maze.cell_rowcol_to_xy((i, j)) for i, row in enumerate(maze.maze_map) for j, c in enumerate(row)
                 if c != 1]
@@ -116,6 +121,8 @@ class AntGoalEnv(gym.Env):
         self._distance = distance
         z = float(self.maze_env.ant_env.data.qpos[2])
         terminated = not (self.healthy_z[0] <= z <= self.healthy_z[1])
+        if not terminated:
+            reward += self.healthy_reward
         info = {"success": success, "goals_reached": self._reached, "distance": distance}
         return self._obs(maze_obs), reward, terminated, False, info
 
