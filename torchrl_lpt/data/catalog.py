@@ -18,6 +18,8 @@ GENERATORS: dict[str, str] = {
     "maze2d-umaze-stitch": "torchrl_lpt.generators.maze2d",
     "maze2d-medium-stitch": "torchrl_lpt.generators.maze2d",
     "connect-four": "torchrl_lpt.generators.connect_four",
+    "antmaze-umaze": "torchrl_lpt.generators.antmaze",
+    "antmaze-umaze-diverse": "torchrl_lpt.generators.antmaze",
     **{f"{env}-{kind}": "torchrl_lpt.generators.locomotion"
        for env in ("hopper", "walker2d", "halfcheetah") for kind in ("medium", "medium-replay")},
 }

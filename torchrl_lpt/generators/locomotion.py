@@ -73,27 +73,31 @@ def dataset_id(name: str) -> str:
     return f"torchrl_lpt/{name}-v{DATASET_VERSION}"
 
 
-def load_policy_index(env: str, policy_dir=None) -> tuple[dict, Path]:
-    """``(index, folder)`` of the snapshot series of ``env`` (``hopper``, ...).
+def load_policy_index(env: str, policy_dir=None, *, env_id: str | None = None) -> tuple[dict, Path]:
+    """``(index, folder)`` of the snapshot series of ``env`` (``hopper``, ..., ``antgoal``).
 
     Args:
         policy_dir: folder with ``index.json`` and the snapshots (default: the package's
             ``policies/<env>``, written by ``python -m torchrl_lpt.generators.sac export``).
+
+    Keyword Args:
+        env_id: the gymnasium id the series must be for (default: ``ENVS[env]``, the locomotion envs).
     """
+    env_id = env_id or ENVS.get(env)
     folder = Path(policy_dir) if policy_dir is not None else POLICY_ROOT / env
     index_file = folder / "index.json"
     if not index_file.is_file():
         raise FileNotFoundError(
             f"no behaviour policies for {env!r} at {folder} (no index.json). Train and ship them with\n"
-            f"  python -m torchrl_lpt.generators.sac --env {ENVS.get(env, env)} --out RUN --resume\n"
+            f"  python -m torchrl_lpt.generators.sac --env {env_id or env} --out RUN --resume\n"
             f"  python -m torchrl_lpt.generators.sac export RUN\n"
             "or pass policy_dir= a folder written by that export.")
     index = json.loads(index_file.read_text())
     missing = [s["file"] for s in index["snapshots"] if not (folder / s["file"]).is_file()]
     if missing:
         raise FileNotFoundError(f"{index_file} lists snapshots that are not in {folder}: {missing}")
-    if index["env_id"] != ENVS.get(env, index["env_id"]):
-        raise ValueError(f"{index_file} is for {index['env_id']}, not {ENVS[env]}")
+    if env_id is not None and index["env_id"] != env_id:
+        raise ValueError(f"{index_file} is for {index['env_id']}, not {env_id}")
     return index, folder
 
 
