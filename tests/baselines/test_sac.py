@@ -142,6 +142,46 @@ def test_export_ships_the_series_up_to_medium(tmp_path):
         "step_0000000.pt", "step_0000400.pt"]
 
 
+def test_a_packed_run_has_no_buffer_and_goes_on_elsewhere(tmp_path):
+    run = tmp_path / "run"
+    train(pendulum_cfg(total_steps=800, eval_every=200), run, progress=False, log=quiet)
+    full = safe_load(run / "checkpoint.pt")
+    assert full["buffer"]["data"] is not None
+    packed = sac.pack(run, tmp_path / "packed", snapshots=2)
+    state = safe_load(packed / "checkpoint.pt")
+    assert state["buffer"] is None and state["counters"] == full["counters"]
+    def same(a, b):
+        if isinstance(a, dict):
+            return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+        if isinstance(a, (list, tuple)):
+            return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+        return torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b
+
+    assert same(state["loss"], full["loss"]) and same(state["optim"], full["optim"])  # networks, optimisers
+    assert not same(state["loss"], safe_load(run / "snapshots" / "step_0000000.pt")["weights"])
+    assert sorted(p.name for p in (packed / "snapshots").iterdir()) == ["step_0000000.pt", "step_0000800.pt"]
+    assert (packed / "checkpoint.pt").stat().st_size < (run / "checkpoint.pt").stat().st_size
+    elsewhere = tmp_path / "elsewhere"  # another machine: the packed folder, copied
+    import shutil
+    shutil.copytree(packed, elsewhere)
+    said = []
+    summary = train(pendulum_cfg(total_steps=1200, eval_every=200), elsewhere, resume=True, progress=False,
+                    log=said.append)
+    assert any("no replay buffer" in m for m in said)
+    rows = read_eval_log(elsewhere)
+    assert [r["env_steps"] for r in rows] == [0, 200, 400, 600, 800, 1000, 1200]  # the log goes on
+    assert summary["env_steps"] == 1200 and summary["updates"] == full["counters"]["updates"] + 100
+    assert len(safe_load(elsewhere / "checkpoint.pt")["buffer"]["data"]["observation"]) == 400  # refilled
+    # export ships from the snapshots the folder has, the medium among them
+    dest = export(elsewhere, tmp_path / "policies", medium="step_0001200.pt", max_snapshots=None)
+    files = [s["file"] for s in json.loads((dest / "index.json").read_text())["snapshots"]]
+    assert files == ["step_0000000.pt", "step_0000800.pt", "step_0001000.pt", "step_0001200.pt"]
+    with pytest.raises(FileNotFoundError, match="step_0000400.pt"):
+        export(elsewhere, tmp_path / "policies", medium="step_0000400.pt")
+    with pytest.raises(FileNotFoundError, match="checkpoint"):
+        sac.pack(tmp_path / "nothing", tmp_path / "x")
+
+
 @pytest.mark.parametrize("bad, match", [
     (dict(env_id="NoSuchEnv-v0"), "NoSuchEnv-v0"),
     (dict(eval_every=300), "eval_every"),

@@ -1,7 +1,8 @@
 """SAC behaviour policies, the D4RL recipe: train, snapshot at every evaluation, stop at *medium*.
 
     python -m torchrl_lpt.generators.sac --env Hopper-v5 --out DIR [--resume] [--steps N]
-    python -m torchrl_lpt.generators.sac export DIR [--to FOLDER] [--max-snapshots K]
+    python -m torchrl_lpt.generators.sac export DIR [--to FOLDER] [--medium SNAPSHOT] [--max-snapshots K]
+    python -m torchrl_lpt.generators.sac pack DIR TO [--snapshots K]
 
 D4RL's locomotion *medium* data come from a SAC policy early-stopped at about a
 third of expert return, and *medium-replay* is that run's replay buffer up to
@@ -27,6 +28,10 @@ Each training episode ``i`` starts from ``reset(seed=seed + i)``
 (:class:`SeededResets`), so a resumed run restarts the episode that was under
 way from the same initial state; when a checkpoint falls on an episode
 boundary the resumed run is the uninterrupted one, step for step.
+
+A run longer than one machine's life: :func:`pack` copies it without the replay buffer (a few MB: the
+checkpoint's networks, optimisers and counters, the logs and a few snapshots), small enough to commit;
+``--resume`` on that folder goes on with an empty buffer that the policy refills.
 """
 from __future__ import annotations
 
@@ -66,6 +71,7 @@ __all__ = [
     "read_eval_log",
     "train",
     "export",
+    "pack",
     "env_key",
     "POLICY_ROOT",
 ]
@@ -458,7 +464,11 @@ def train(cfg: SACConfig, out, *, resume: bool = False, progress: bool = True, l
             loss.load_state_dict(state["loss"])
             for k, opt in optim.items():
                 opt.load_state_dict(state["optim"][k])
-            _load_buffer_state(rb, state["buffer"])
+            if state["buffer"] is not None:
+                _load_buffer_state(rb, state["buffer"])
+            else:  # a packed run (:func:`pack`): the networks, optimisers and counters, no transitions
+                log(f"[{cfg.env_id}] {ckpt_path} holds no replay buffer (a packed run): it refills from here, "
+                    f"updates go on from {int(state['counters']['updates']):,}")
             counters = dict(state["counters"])
             medium = state["medium"]
             seeded.episode = state["episode"]  # replay the start of the episode that was under way
@@ -637,6 +647,9 @@ def export(run, to=None, *, medium: str | None = None, max_snapshots: int | None
         raise ValueError(f"medium={medium!r} is not a snapshot of {run}/eval.csv ({names[0]} ... {names[-1]})")
     rows = rows[: names.index(medium) + 1]
     med = rows[-1]
+    if not (run / "snapshots" / medium).is_file():
+        raise FileNotFoundError(f"{run}/snapshots/{medium} is missing (a packed run keeps only some snapshots)")
+    rows = [r for r in rows if (run / "snapshots" / r["snapshot"]).is_file()]  # a packed run's are a subset
     keep = [rows[i] for i in _spread(len(rows), max_snapshots or len(rows))]
     dest = Path(to) if to is not None else POLICY_ROOT / env_key(cfg["env_id"])
     staging = dest.with_name(f".{dest.name}.staging")
@@ -654,6 +667,40 @@ def export(run, to=None, *, medium: str | None = None, max_snapshots: int | None
         "sac_config": cfg,
     }
     (staging / "index.json").write_text(json.dumps(index, indent=2))
+    if dest.exists():
+        shutil.rmtree(dest)
+    staging.rename(dest)
+    return dest
+
+
+def pack(run, to, *, snapshots: int = 5) -> Path:
+    """A run folder small enough to commit: everything :func:`train` needs to go on, less the replay buffer.
+
+    ``to`` gets the checkpoint without its transitions (networks, optimisers, counters, RNG states: a few MB
+    where the buffer grows to hundreds), ``config.json``, ``eval.csv``, ``medium.json`` if any, and
+    ``snapshots`` of the snapshots spread over the run (always the first and the last). ``train(cfg, to,
+    resume=True)`` continues it on another machine with an empty buffer, which the policy then refills.
+
+    Returns:
+        the folder ``to`` (replaced atomically).
+    """
+    run, dest = Path(run), Path(to)
+    if not (run / "checkpoint.pt").is_file():
+        raise FileNotFoundError(f"{run} holds no SAC checkpoint (checkpoint.pt) to pack")
+    if snapshots < 1:
+        raise ValueError(f"snapshots must be >= 1, got {snapshots}")
+    state = safe_load(run / "checkpoint.pt")
+    state["buffer"] = None
+    rows = [r for r in read_eval_log(run) if (run / "snapshots" / r["snapshot"]).is_file()]
+    staging = dest.with_name(f".{dest.name}.staging")
+    shutil.rmtree(staging, ignore_errors=True)
+    (staging / "snapshots").mkdir(parents=True)
+    atomic_save(state, staging / "checkpoint.pt")
+    for name in ("config.json", "eval.csv", "medium.json"):
+        if (run / name).is_file():
+            shutil.copy2(run / name, staging / name)
+    for i in _spread(len(rows), snapshots):
+        shutil.copy2(run / "snapshots" / rows[i]["snapshot"], staging / "snapshots" / rows[i]["snapshot"])
     if dest.exists():
         shutil.rmtree(dest)
     staging.rename(dest)
@@ -691,6 +738,22 @@ def _parse_train(argv):
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "pack":
+        p = argparse.ArgumentParser(prog="python -m torchrl_lpt.generators.sac pack",
+                                    description="copy a run without its replay buffer (to commit it; --resume "
+                                                "continues it elsewhere)")
+        p.add_argument("run")
+        p.add_argument("to")
+        p.add_argument("--snapshots", type=int, default=5, help="snapshots to keep, spread over the run")
+        a = p.parse_args(argv[1:])
+        try:
+            dest = pack(a.run, a.to, snapshots=a.snapshots)
+        except (FileNotFoundError, ValueError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        size = sum(f.stat().st_size for f in dest.rglob("*") if f.is_file()) / 1e6
+        print(f"{dest}: {size:.1f} MB; continue it with --out {dest} --resume (or copy it first)")
+        return 0
     if argv and argv[0] == "export":
         p = argparse.ArgumentParser(prog="python -m torchrl_lpt.generators.sac export",
                                     description="copy a run's snapshots up to medium into the package")
