@@ -250,7 +250,9 @@ def test_dataset_preset_and_target_errors_come_before_any_work(tmp_path, capsys)
     assert example.cli(["--dataset", "maze2d-typo", "--root", str(root), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: Minari dataset 'maze2d-typo' not found") and err.count("\n") == 1
-    assert "did you mean 'maze2d-umaze'?" in err and "Generators: connect-four" in err
+    assert "did you mean 'maze2d-umaze'?" in err
+    generators = err.split("Generators: ", 1)[1].split(" (", 1)[0].split(", ")  # every generator, sorted
+    assert generators == sorted(generators) and {"antmaze-umaze", "connect-four", "maze2d-umaze"} <= set(generators)
     with pytest.raises(KeyError, match="unknown LPTConfig field 'hiddn'"):
         example.main(tiny_args(root, out, "hiddn=3"))
     with pytest.raises(ValueError, match="target return 'high' is not a number"):
