@@ -21,7 +21,8 @@
 # Budget, from the CPU seconds per LPT step measured here (1 thread): ~1.0 s on maze2d-umaze-stitch alone on
 # the machine, 2.4 s on maze2d-medium-stitch (3 layers, 64-step context; two jobs on the 2 cores, before
 # bucket_by_length), ~1.0-1.5 s on hopper medium-replay, 1.6-2.3 s on walker2d-medium-replay (two jobs; a
-# seed at 300 steps took ~35 min of wall time with DT-final to 1.25x and the diagnostics). A seed takes LPT's budget B (STEPS x that), the three baselines 3 x 3B and the
+# seed at 300 steps took ~35 min of wall time with DT-final to 1.25x and the diagnostics), 2.0-2.5 s on
+# halfcheetah-medium-replay (two jobs; ~27 min of wall time per seed at 300 steps, the same way). A seed takes LPT's budget B (STEPS x that), the three baselines 3 x 3B and the
 # evaluations and plan diagnostics ~0.5B: ~10.5 B, i.e. ~3 h of CPU per seed at STEPS=1000 and 1 s per step and ~60 h for 5 seeds x 4 datasets on one core (maze2d-large, horizon
 # 800 and 4 layers, more). Run one job per core (give each a disjoint --seeds list and the same OUT); a
 # stopped job continues with the seeds it has not finished (--resume semantics of equal_compute.py).
