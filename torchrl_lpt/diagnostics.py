@@ -371,9 +371,16 @@ def plan_use_sentence(d: PlanDiagnostics) -> str:
             f"({d.info_gain:+.3f} nats per step, below {PLAN_USED_NATS}), so LPT acts like behaviour cloning")
     if not used:
         return head + "."
-    reach = ("moves the policy towards the best trajectories" if d.plan_gain_top >= PLAN_USED_NATS else
-             "does not move the policy towards the best trajectories")
-    return f"{head}; planning for y = {d.target_return:g} {reach} ({d.plan_gain_top:+.2f} nats per step)."
+    reach = "moves the policy towards" if d.plan_gain_top >= PLAN_USED_NATS else "does not move the policy towards"
+    sentence = (f"{head}; planning for y = {d.target_return:g} {reach} the set's best trajectories (mean return "
+                f"{d.top_return_mean:.4g}; {d.plan_gain_top:+.2f} nats per step).")
+    if d.top_return_mean < d.target_return and d.plan_gain_top_matched == d.plan_gain_top_matched:  # not NaN
+        # y is not their return (often the data's single best, or the set holds no good trajectory): whether
+        # planning reaches a return's behaviour is then the matched figure's question
+        own = "better" if d.plan_gain_top_matched >= PLAN_USED_NATS else "no better"
+        sentence += (f" They return less than y: planned for their own returns, the plans explain them {own} than "
+                     f"a random plan ({d.plan_gain_top_matched:+.2f} nats per step).")
+    return sentence
 
 
 def main(argv=None) -> int:
