@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from dataclasses import asdict, dataclass
 from typing import Sequence
@@ -374,7 +375,7 @@ def plan_use_sentence(d: PlanDiagnostics) -> str:
     reach = "moves the policy towards" if d.plan_gain_top >= PLAN_USED_NATS else "does not move the policy towards"
     sentence = (f"{head}; planning for y = {d.target_return:g} {reach} the set's best trajectories (mean return "
                 f"{d.top_return_mean:.4g}; {d.plan_gain_top:+.2f} nats per step).")
-    if d.top_return_mean < d.target_return and d.plan_gain_top_matched == d.plan_gain_top_matched:  # not NaN
+    if d.top_return_mean < d.target_return and not math.isnan(d.plan_gain_top_matched):
         # y is not their return (often the data's single best, or the set holds no good trajectory): whether
         # planning reaches a return's behaviour is then the matched figure's question
         own = "better" if d.plan_gain_top_matched >= PLAN_USED_NATS else "no better"

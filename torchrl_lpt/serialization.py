@@ -15,6 +15,8 @@ from __future__ import annotations
 import enum
 import os
 import re
+import shutil
+import uuid
 from collections import OrderedDict
 from pathlib import Path, PurePath
 
@@ -22,7 +24,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["UnsafeCheckpointError", "atomic_save", "safe_load", "to_plain", "convert_checkpoint", "CONVERT_COMMAND"]
+__all__ = ["UnsafeCheckpointError", "atomic_save", "replace_dir", "safe_load", "to_plain", "convert_checkpoint", "CONVERT_COMMAND"]
 
 CONVERT_COMMAND = "python -m torchrl_lpt.checkpoint convert {old} {new} --trust-checkpoint"
 _SCALARS = (type(None), bool, int, float, complex, str, torch.dtype, torch.device)
@@ -189,3 +191,15 @@ def convert_checkpoint(old, new, *, trust_checkpoint: bool = False) -> Path:
     atomic_save(state, new)  # atomic_save makes it plain (to_plain)
     safe_load(new)
     return new
+
+
+def replace_dir(src, dest) -> Path:
+    """Move folder ``src`` onto ``dest`` (same file system). An existing ``dest`` is renamed aside first and
+    deleted only after ``src`` took its place, so a process killed on the way leaves one of the two whole."""
+    src, dest = Path(src), Path(dest)
+    trash = dest.with_name(f".{dest.name}.trash-{uuid.uuid4().hex}")
+    if dest.exists():
+        dest.rename(trash)
+    src.rename(dest)
+    shutil.rmtree(trash, ignore_errors=True)
+    return dest

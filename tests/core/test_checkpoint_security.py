@@ -249,3 +249,18 @@ def test_an_older_sac_checkpoint_converts_and_resumes(tmp_path):
     assert summary["env_steps"] == 400 and summary["stopped"] == "budget"
     resaved = torch.load(out / "checkpoint.pt", weights_only=True)
     assert torch.equal(resaved["buffer"]["data"]["observation"], buffer["observation"])
+
+
+def test_replace_dir_swaps_a_folder_in_and_leaves_no_trash(tmp_path):
+    from torchrl_lpt.serialization import replace_dir
+
+    old, new = tmp_path / "dest", tmp_path / ".staging"
+    old.mkdir(), new.mkdir()
+    (old / "a.txt").write_text("old"), (new / "b.txt").write_text("new")
+    assert replace_dir(new, old) == old
+    assert sorted(p.name for p in old.iterdir()) == ["b.txt"] and not new.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dest"]  # the old folder is gone, no trash left
+    fresh = tmp_path / ".again"
+    fresh.mkdir()
+    replace_dir(fresh, tmp_path / "elsewhere")  # no dest yet: a plain move
+    assert (tmp_path / "elsewhere").is_dir() and not fresh.exists()

@@ -25,6 +25,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from ..serialization import replace_dir
 from .catalog import GENERATORS
 
 __all__ = [
@@ -270,13 +271,7 @@ def write_minari_dataset(
                 dataset.storage.update_metadata(extra)
         final.parent.mkdir(parents=True, exist_ok=True)
         _move_namespaces(staging, root)
-        if final.exists():  # force: swap the old one out, then delete it
-            trash = root / f".trash-{uuid.uuid4().hex}"
-            final.rename(trash)
-            (staging / dataset_id).rename(final)
-            shutil.rmtree(trash)
-        else:
-            (staging / dataset_id).rename(final)
+        replace_dir(staging / dataset_id, final)  # force: the old one swapped out, then deleted
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return final

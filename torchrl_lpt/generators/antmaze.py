@@ -41,6 +41,7 @@ from tqdm.auto import tqdm
 from ..data import minari_io
 from ..data.references import D4RL_REF_SCORES
 from ..envs.antgoal import ENV_ID as POLICY_ENV_ID
+from ..envs.antgoal import SUCCESS_RADIUS  # gymnasium-robotics' MazeEnv success distance
 from ..envs.pointmaze import WaypointController
 from .locomotion import load_policy_index
 from .sac import POLICY_ROOT, load_snapshot
@@ -52,7 +53,6 @@ DEFAULT_STEPS = {name: 1_000_000 for name in NAMES}  # D4RL's size
 DATASET_VERSION = 0
 ACTION_NOISE = 0.2  # std of the Gaussian added to the policy's action (Minari's AntMaze script)
 MAX_EPISODE_STEPS = 700  # the umaze task's horizon (AntMaze_UMaze's time limit, the antmaze preset's)
-SUCCESS_RADIUS = 0.45  # gymnasium-robotics' MazeEnv success distance
 N_ENVS = 10  # envs stepped together (the data depend on it, with the seed)
 POLICY = "antgoal"  # POLICY_ROOT/antgoal, the export of the AntGoal-v0 SAC run
 MAZE_ENV_ID = "AntMaze_UMaze-v5"

@@ -53,7 +53,7 @@ import torch
 from torch import nn
 
 from ..eval import evaluate, keep_num_threads
-from ..serialization import atomic_save, safe_load
+from ..serialization import atomic_save, replace_dir, safe_load
 from ..data.references import D4RL_REF_SCORES
 from ..envs.antgoal import register as _register_antgoal
 
@@ -667,10 +667,7 @@ def export(run, to=None, *, medium: str | None = None, max_snapshots: int | None
         "sac_config": cfg,
     }
     (staging / "index.json").write_text(json.dumps(index, indent=2))
-    if dest.exists():
-        shutil.rmtree(dest)
-    staging.rename(dest)
-    return dest
+    return replace_dir(staging, dest)
 
 
 def pack(run, to, *, snapshots: int = 5) -> Path:
@@ -682,7 +679,7 @@ def pack(run, to, *, snapshots: int = 5) -> Path:
     resume=True)`` continues it on another machine with an empty buffer, which the policy then refills.
 
     Returns:
-        the folder ``to`` (replaced atomically).
+        the folder ``to`` (an older one is replaced only once the new one is complete).
     """
     run, dest = Path(run), Path(to)
     if not (run / "checkpoint.pt").is_file():
@@ -701,10 +698,7 @@ def pack(run, to, *, snapshots: int = 5) -> Path:
             shutil.copy2(run / name, staging / name)
     for i in _spread(len(rows), snapshots):
         shutil.copy2(run / "snapshots" / rows[i]["snapshot"], staging / "snapshots" / rows[i]["snapshot"])
-    if dest.exists():
-        shutil.rmtree(dest)
-    staging.rename(dest)
-    return dest
+    return replace_dir(staging, dest)
 
 
 # ------------------------------------------------------------------------------------------ CLI
