@@ -2,7 +2,8 @@
 
 No AntMaze data can be made here without a trained Ant policy, so a tiny dataset in Minari's layout is
 written from random actions (one episode is moved onto the goal), only to exercise the reader, the eval
-env that ``recover_environment(eval_env=True)`` gives, and success read from the env's ``info["success"]``.
+env that ``recover_environment(eval_env=True)`` gives, success read from the env's ``info["success"]``, and the
+example end to end with the AntMaze baselines.
 """
 from __future__ import annotations
 
@@ -126,3 +127,28 @@ def test_evaluate_reports_a_success_rate(antmaze_root):
     assert result.success is not None and result.success.tolist() == [False, False]  # standing still: not there
     assert result.lengths.tolist() == [STEPS, STEPS] and result.returns.tolist() == [0.0, 0.0]
     assert result.summary()["eval/success_rate"] == 0.0
+
+
+def test_the_example_trains_and_evaluates_lpt_and_the_antmaze_baselines(antmaze_root, tmp_path):
+    """The example on AntMaze data, as a user runs it: LPT, DT-final, DT-RTG, BC and IQL (the usual AntMaze
+    baselines, issue #32) train on the flattened observations and play the eval env, which reads success."""
+    import json
+
+    from _examples import HAS_TRANSFORMERS, load_example
+
+    baselines = ["--baseline", "bc", "--baseline", "iql"]
+    if HAS_TRANSFORMERS:
+        baselines += ["--baseline", "dt", "--baseline", "dt-rtg"]
+    out = tmp_path / "run"
+    code = load_example("lpt_d4rl").cli([
+        "--dataset", DATASET_ID, "--root", str(antmaze_root), "--out", str(out), "--steps", "2", "--seeds", "0",
+        "--eval-episodes", "2", "--n-envs", "2", "--no-plots", "--heldout-fraction", "0", *baselines,
+        "dt.train_steps=2", "bc.train_steps=2", "iql.train_steps=2"])
+    assert code == 0
+    payload = json.loads((out / "results.json").read_text())
+    expected = {"LPT", "LPT-EI", "BC", "IQL"} | ({"DT-final", "DT-RTG"} if HAS_TRANSFORMERS else set())
+    assert set(payload["aggregate"]) == expected
+    for method in expected:  # the env's info["success"] reached the table: a rate, here 0 (no plan reaches the goal
+        row = payload["aggregate"][method]  # from the U's tip in STEPS steps)
+        assert row["success_mean"] == 0.0, (method, row)
+    assert payload["config"]["name"] == "antmaze"  # the preset the id picks
