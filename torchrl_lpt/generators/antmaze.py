@@ -44,7 +44,7 @@ from ..envs.antgoal import ENV_ID as POLICY_ENV_ID
 from ..envs.antgoal import SUCCESS_RADIUS  # gymnasium-robotics' MazeEnv success distance
 from ..envs.pointmaze import WaypointController
 from .locomotion import load_policy_index
-from .sac import POLICY_ROOT, load_snapshot
+from .sac import load_snapshot
 
 __all__ = ["DEFAULT_STEPS", "NAMES", "WaypointAnt", "dataset_id", "generate", "make_antmaze_env", "rollout"]
 
